@@ -176,6 +176,20 @@ def _estimator_config(meas, args):
             print(f"warning: {meas.source}: simulated with a characterised noise model ({gyro}, {mag}); "
                   f"pass --noise NOISE.yaml to estimate with the same numbers", file=sys.stderr)
         gyro, mag = gyro.split("+")[0], mag.split("+")[0]
+    # a real log names its sensor (e.g. 'px4', 'broad-myon-aktos-t'), not one of our profiles: its noise
+    # is unknown here, so the stock profiles stand in, with a warning (a profile named by the user must exist)
+    from fusion.simulate.profiles import GYRO_PROFILES, MAG_PROFILES
+    stand_in = [(role, name, dflt) for role, name, dflt, known, given in
+                (("gyro", gyro, "mpu6050", GYRO_PROFILES, args.gyro), ("mag", mag, "hmc5883l", MAG_PROFILES, args.mag))
+                if not given and name not in known]
+    if stand_in:
+        if not (getattr(args, "noise", None) or getattr(args, "noise_from_log", False)):
+            print(f"warning: {meas.source}: the log names sensor profile(s) "
+                  f"{', '.join(f'{r} {n!r}' for r, n, _ in stand_in)} with no noise model here; using "
+                  f"{', '.join(d for _, _, d in stand_in)}; pass --noise-from-log (real sensors) or --noise NOISE.yaml",
+                  file=sys.stderr)
+        gyro = "mpu6050" if any(r == "gyro" for r, _, _ in stand_in) else gyro
+        mag = "hmc5883l" if any(r == "mag" for r, _, _ in stand_in) else mag
     gp, mp = _load_profiles(gyro, mag)
     frame = args.frame or default_frame(meas)
     over = {"frame": frame}
@@ -226,6 +240,17 @@ def print_run_summary(s: dict) -> None:
         rows.append(("iSAM2 vs MEKF", f"{100 * ag['fraction_within_3sigma']:.1f} % of {ag['n']} epochs within 3 combined sigma; "
                                       f"RMS {ag['rms_sigma']:.2f} sigma ({ag['rms_deg']:.3f} deg), max {ag['max_sigma']:.2f} sigma "
                                       f"({ag['max_deg']:.3f} deg) after {ag['after_s']:.0f} s"))
+    ref = s.get("reference")
+    if ref:
+        parts = []
+        if "tilt_diff_rms_deg" in ref:
+            parts.append(f"tilt RMS {ref['tilt_diff_rms_deg']:.3f} deg, heading mean {ref['heading_diff_mean_deg']:+.2f} "
+                         f"RMS {ref['heading_diff_rms_deg']:.2f} deg")
+        elif "attitude_diff_rms_deg" in ref:
+            parts.append(f"attitude RMS {ref['attitude_diff_rms_deg']:.3f} deg")
+        if "bias_diff_final_deg_h" in ref:
+            parts.append("bias ours-theirs " + _fmt3(ref["bias_diff_final_deg_h"], "{:+.2f}") + " deg/h")
+        rows.append((f"vs {ref['name']}", "; ".join(parts) + f" after {ref['settle_after_s']:.0f} s (not truth)"))
     lat = s["diagnostics"].get("latency")
     if lat:
         rows.append(("update latency", f"p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms over {lat['updates']} updates"))

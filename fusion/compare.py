@@ -12,7 +12,7 @@ import numpy as np
 
 from fusion.errors import FusionError
 from fusion.estimators import get_estimator
-from fusion.metrics import accuracy
+from fusion.metrics import accuracy, against_reference
 from fusion.types import Estimate, Measurements
 
 COMPARE_ESTIMATORS = ("isam2", "fixed-lag", "batch", "mekf", "thesis-kf")
@@ -80,6 +80,9 @@ def compare_rows(meas: Measurements, results: list[Result]) -> list[dict]:
                 if "bias_error_final_deg_h" in acc:
                     row["bias_error_final_deg_h"] = acc["bias_error_final_deg_h"]
                     row["bias_rms_deg_h"] = acc["bias_rms_deg_h"]
+            ref = against_reference(est, meas.reference)
+            if ref is not None:
+                row["reference"] = ref
             if mekf is not None and r.name != "mekf" and est.frame == mekf.frame:
                 try:
                     ag = mekf_agreement(est if label.endswith("(filtered)") else _as_filtered(est), mekf)
@@ -124,4 +127,31 @@ def format_compare(rows: list[dict], has_truth: bool) -> str:
         out.append("(no truth in this log: accuracy columns are empty; agreement with the MEKF is shown)")
     out.append("attitude errors after the first quarter of the record (geodesic angle); NEES: 3 when consistent")
     out += notes
+    ref_table = format_reference(rows)
+    if ref_table:
+        out += ["", ref_table]
+    return "\n".join(out)
+
+
+def format_reference(rows: list[dict]) -> str:
+    """The second table of ``fusion compare`` when the log carries another estimator's output (e.g.
+    PX4's EKF2): our estimates beside it. Differences, not errors: the reference is not truth."""
+    refs = [(r["estimator"], r["reference"]) for r in rows if "reference" in r]
+    if not refs:
+        return ""
+    name = refs[0][1]["name"]
+    head = ["estimator", "tilt RMS deg", "tilt max deg", "heading mean deg", "heading RMS deg", "att RMS deg",
+            "bias diff x/y/z deg/h", "theirs x/y/z deg/h"]
+    f = lambda d, k, fmt: fmt.format(d[k]) if k in d else "-"
+    v = lambda d, k: "/".join(f"{x:+.1f}" for x in d[k]) if k in d else "-"
+    lines = [[lbl, f(d, "tilt_diff_rms_deg", "{:.3f}"), f(d, "tilt_diff_max_deg", "{:.3f}"),
+              f(d, "heading_diff_mean_deg", "{:+.2f}"), f(d, "heading_diff_rms_deg", "{:.2f}"),
+              f(d, "attitude_diff_rms_deg", "{:.3f}"), v(d, "bias_diff_final_deg_h"), v(d, "bias_reference_final_deg_h")]
+             for lbl, d in refs]
+    widths = [max(len(h), *(len(l[i]) for l in lines)) for i, h in enumerate(head)]
+    fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    out = [f"Against {name} (in the log; a reference estimate, not truth)", fmt(head), "  ".join("-" * w for w in widths)]
+    out += [fmt(l) for l in lines]
+    out.append(f"after the first quarter of the record ({refs[0][1]['settle_after_s']:.0f} s); tilt: angle between the "
+               f"vertical axes; heading: ZYX yaw, ours minus theirs; bias diff: ours minus theirs at our last epoch")
     return "\n".join(out)

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from fusion.frames import cone_angle_deg, quat_wxyz_to_rotation
-from fusion.types import Estimate, Measurements, Truth
+from fusion.types import Estimate, Measurements, Reference, Truth
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
 
 SETTLE_FRACTION = 0.25     # accuracy is scored after the first quarter of the record (alignment, bias)
@@ -91,6 +91,59 @@ def accuracy(est: Estimate, meas: Measurements) -> dict | None:
     return out
 
 
+def tilt_heading_deg(est: Estimate, ref_t_ns: np.ndarray, ref_q_wxyz: np.ndarray, frame: str):
+    """Per estimate epoch inside the reference's span: the tilt difference (angle between the two
+    body-frame vertical directions: z is the vertical of both 'ned' and 'enu'), the heading difference
+    (ZYX yaw, wrapped to +-180 deg) and the whole-rotation (geodesic) difference, in degrees; and the
+    in-span mask. The reference attitude is slerped to the estimate epochs."""
+    R_ref, inside = truth_attitude_at(Truth(frame=frame, attitude_t_ns=ref_t_ns, q_ref_body_wxyz=ref_q_wxyz), est.t_ns)
+    R_est = quat_wxyz_to_rotation(est.q_ref_body_wxyz)
+    ue, ur = R_est.inv().apply([0.0, 0.0, 1.0]), R_ref.inv().apply([0.0, 0.0, 1.0])
+    tilt = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", ue, ur), -1.0, 1.0)))
+    dh = (R_est.as_euler("ZYX")[:, 0] - R_ref.as_euler("ZYX")[:, 0] + math.pi) % (2 * math.pi) - math.pi
+    whole = (R_est * R_ref.inv()).magnitude()
+    return tilt[inside], np.degrees(dh[inside]), np.degrees(whole[inside]), inside
+
+
+def against_reference(est: Estimate, ref: Reference | None) -> dict | None:
+    """Our estimate beside another estimator's output in the log (``Measurements.reference``, e.g. PX4's
+    onboard EKF2). Differences, not errors: neither side is truth. Scored after the first quarter of
+    the record (as ``accuracy``). None when there is no reference, its frame differs or nothing overlaps.
+
+    Keys: ``name``, ``epochs``, ``settle_after_s``, ``attitude_diff_rms_deg`` (whole rotation), and in
+    'ned'/'enu' ``tilt_diff_rms_deg`` / ``tilt_diff_max_deg`` / ``heading_diff_mean_deg`` /
+    ``heading_diff_rms_deg``; with a reference bias ``bias_diff_final_deg_h`` (ours minus theirs at our
+    last epoch inside their span) and ``bias_diff_rms_deg_h`` (per body axis)."""
+    if ref is None or ref.frame != est.frame:
+        return None
+    t_s = (est.t_ns - est.t_ns[0]) * 1e-9
+    settled = t_s >= SETTLE_FRACTION * t_s[-1]
+    out = {"name": ref.name, "settle_after_s": float(SETTLE_FRACTION * t_s[-1])}
+    if ref.attitude_t_ns is not None:
+        tilt, dh, whole, inside = tilt_heading_deg(est, ref.attitude_t_ns, ref.q_ref_body_wxyz, ref.frame)
+        sel = settled[inside]
+        if sel.any():
+            out["epochs"] = int(sel.sum())
+            out["attitude_diff_rms_deg"] = float(np.sqrt(np.mean(whole[sel] ** 2)))
+            if ref.frame in ("ned", "enu"):
+                out["tilt_diff_rms_deg"] = float(np.sqrt(np.mean(tilt[sel] ** 2)))
+                out["tilt_diff_max_deg"] = float(tilt[sel].max())
+                out["heading_diff_mean_deg"] = float(np.mean(dh[sel]))
+                out["heading_diff_rms_deg"] = float(np.sqrt(np.mean(dh[sel] ** 2)))
+    if ref.bias_t_ns is not None:
+        tb = ref.bias_t_ns
+        inside = (est.t_ns >= tb[0]) & (est.t_ns <= tb[-1]) & settled
+        if inside.any():
+            tq = (est.t_ns[inside] - tb[0]).astype(float)
+            b_ref = np.stack([np.interp(tq, (tb - tb[0]).astype(float), ref.gyro_bias_body_rad_s[:, i])
+                              for i in range(3)], axis=-1)
+            db = (est.gyro_bias_body_rad_s[inside] - b_ref) * DEG_H_PER_RAD_S
+            out["bias_diff_final_deg_h"] = [float(x) for x in db[-1]]
+            out["bias_diff_rms_deg_h"] = [float(x) for x in np.sqrt(np.mean(db ** 2, axis=0))]
+            out["bias_reference_final_deg_h"] = [float(x) for x in b_ref[-1] * DEG_H_PER_RAD_S]
+    return out if len(out) > 2 else None
+
+
 def observability(est: Estimate, meas: Measurements, config) -> dict:
     """The weakest axis of the final attitude covariance, the bias sigma against the ARW floor, and
     how far the field direction swept in the body and reference frames."""
@@ -160,6 +213,9 @@ def summary(est: Estimate, meas: Measurements, config) -> dict:
         if est.filtered is not None:
             fa = accuracy(est.filtered, meas)
             out["accuracy_filtered"] = fa
+    ref = against_reference(est, meas.reference)
+    if ref is not None:
+        out["reference"] = ref
     return out
 
 

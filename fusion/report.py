@@ -78,6 +78,11 @@ def plot_bias(meas: Measurements, estimates: dict[str, Estimate], path: Path) ->
         tb = (meas.truth.bias_t_ns - t0) * 1e-9
         for i, ax in enumerate(axes):
             ax.plot(tb, meas.truth.gyro_bias_body_rad_s[:, i] * DEG_H_PER_RAD_S, "k", lw=1.2, label="truth")
+    ref = meas.reference
+    if ref is not None and ref.bias_t_ns is not None:
+        tb = (ref.bias_t_ns - t0) * 1e-9
+        for i, ax in enumerate(axes):
+            ax.plot(tb, ref.gyro_bias_body_rad_s[:, i] * DEG_H_PER_RAD_S, "k--", lw=1.0, label=ref.name)
     for i, ax in enumerate(axes):
         ax.set_ylabel(f"bias {'xyz'[i]} [deg/h]")
         ax.grid(alpha=0.3)
@@ -90,6 +95,35 @@ def plot_bias(meas: Measurements, estimates: dict[str, Estimate], path: Path) ->
     axes[0].legend(fontsize=7, ncol=3, loc="upper right")
     axes[-1].set_xlabel("time since start [s]")
     fig.suptitle("Gyro bias estimates with ±3σ bounds (body axes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_reference_diff(meas: Measurements, estimates: dict[str, Estimate], path: Path) -> Path | None:
+    """Tilt and heading of each estimate against the log's reference estimator (e.g. PX4's EKF2)."""
+    from fusion.metrics import tilt_heading_deg
+    ref = meas.reference
+    if ref is None or ref.attitude_t_ns is None or ref.frame not in ("ned", "enu"):
+        return None
+    plt = _plt()
+    t0 = int(meas.gyro_t_ns[0])
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(10, 6))
+    for name, est in estimates.items():
+        if est.frame != ref.frame:
+            continue
+        tilt, dh, _, inside = tilt_heading_deg(est, ref.attitude_t_ns, ref.q_ref_body_wxyz, ref.frame)
+        t = _t_s(est, t0)[inside]
+        axes[0].plot(t, tilt, lw=0.8, label=name)
+        axes[1].plot(t, dh, lw=0.8, label=name)
+    axes[0].set_ylabel("tilt difference [deg]")
+    axes[1].set_ylabel("heading, ours - theirs [deg]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=3, loc="upper right")
+    axes[-1].set_xlabel("time since start [s]")
+    fig.suptitle(f"Our estimates against {ref.name} (a reference estimate, not truth)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -138,6 +172,9 @@ def write_compare_plots(meas: Measurements, estimates: dict[str, Estimate], out_
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     p = plot_attitude_errors(meas, estimates, out_dir / "attitude_error.png")
+    if p is not None:
+        paths.append(p)
+    p = plot_reference_diff(meas, estimates, out_dir / "reference_diff.png")
     if p is not None:
         paths.append(p)
     paths.append(plot_bias(meas, estimates, out_dir / "gyro_bias.png"))

@@ -104,6 +104,36 @@ class Truth:
 
 
 @dataclass(frozen=True)
+class Reference:
+    """Another estimator's output carried in the log (e.g. PX4's onboard EKF2 as ``/px4/attitude`` and
+    ``/px4/gyro_bias``), set beside ours by ``fusion compare`` / ``fusion run``. Not truth: an estimate
+    with its own errors. Either series may be absent (None)."""
+
+    name: str                                          # e.g. 'PX4 EKF2 (onboard)'
+    frame: str                                         # reference frame of the attitude: 'ned' or 'enu' ('eci')
+    attitude_t_ns: Optional[np.ndarray] = None         # (N,) int64
+    q_ref_body_wxyz: Optional[np.ndarray] = None       # (N, 4) body -> reference
+    bias_t_ns: Optional[np.ndarray] = None             # (N2,) int64
+    gyro_bias_body_rad_s: Optional[np.ndarray] = None  # (N2, 3)
+
+    def __post_init__(self):
+        if self.frame not in REFERENCE_FRAMES:
+            raise ConfigError(f"reference frame: expected one of {REFERENCE_FRAMES}, got {self.frame!r}")
+        if (self.attitude_t_ns is None) != (self.q_ref_body_wxyz is None):
+            raise ConfigError("reference attitude_t_ns and q_ref_body_wxyz must be given together")
+        if (self.bias_t_ns is None) != (self.gyro_bias_body_rad_s is None):
+            raise ConfigError("reference bias_t_ns and gyro_bias_body_rad_s must be given together")
+        if self.attitude_t_ns is not None:
+            n = len(self.attitude_t_ns)
+            _check_times("reference attitude_t_ns", self.attitude_t_ns, n)
+            if self.q_ref_body_wxyz.shape != (n, 4):
+                raise ConfigError(f"reference q_ref_body_wxyz: expected shape ({n}, 4), got {self.q_ref_body_wxyz.shape}")
+        if self.bias_t_ns is not None:
+            _check_times("reference bias_t_ns", self.bias_t_ns, len(self.bias_t_ns))
+            _check_vec3("reference gyro_bias_body_rad_s", self.gyro_bias_body_rad_s, len(self.bias_t_ns))
+
+
+@dataclass(frozen=True)
 class Measurements:
     """What the estimators consume: gyro and magnetometer samples, a position source, optional truth.
 
@@ -120,6 +150,7 @@ class Measurements:
     orbit: Optional[Orbit] = None
     gnss: Optional[GnssTrack] = None
     truth: Optional[Truth] = None
+    reference: Optional[Reference] = None             # another estimator's output in the log (not truth)
     source: str = ""                                  # file name or scenario, for messages
     sensor_profile: dict = field(default_factory=dict)  # e.g. {'gyro': 'mpu6050', 'mag': 'hmc5883l'}
     notes: dict = field(default_factory=dict)         # counters and warnings from the reader

@@ -73,7 +73,7 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Metadata, Schema
 
 from fusion.errors import ConfigError, LogError, LogUnitsError
-from fusion.types import (REFERENCE_FRAMES, Estimate, GnssTrack, Measurements, Orbit, Site, Truth)
+from fusion.types import (REFERENCE_FRAMES, Estimate, GnssTrack, Measurements, Orbit, Reference, Site, Truth)
 
 from . import schemas as S
 
@@ -508,7 +508,7 @@ _ROLE_ARG = {"gyro": "imu_topic", "mag": "mag_topic", "gnss": "gnss_topic"}
 _ROLE_SCHEMA = {"gyro": S.IMU, "mag": S.MAGNETIC_FIELD, "gnss": S.NAV_SAT_FIX}
 _ROLE_DEFAULT = {"gyro": S.TOPIC_IMU, "mag": S.TOPIC_MAG, "gnss": S.TOPIC_GNSS}
 # Topics that are never sensor input: our own outputs and simulated truth.
-_NOT_INPUT_PREFIXES = ("/fusion/", "/truth/")
+_NOT_INPUT_PREFIXES = ("/fusion/", "/truth/") + tuple(S.REFERENCE_SOURCES)
 
 
 def _topic_list(scan: McapScan) -> str:
@@ -700,6 +700,53 @@ def _read_truth(scan: McapScan, notes: dict) -> Optional[Truth]:
                  field_t_ns=series["field"][0], b_ref_T=series["field"][1])
 
 
+def _read_reference(scan: McapScan, notes: dict) -> Optional[Reference]:
+    """Another estimator's output in the log (``logs.schemas.REFERENCE_SOURCES``, e.g. PX4's EKF2), the
+    first source present. Quaternions not of unit norm or not finite are dropped and counted
+    (``notes['reference_invalid']``): a reference is compared against, never trusted blindly."""
+    topics = scan.topics()
+    for prefix, name in S.REFERENCE_SOURCES.items():
+        t_att, t_bias = prefix + S.REFERENCE_ATTITUDE, prefix + S.REFERENCE_GYRO_BIAS
+        if t_att not in topics and t_bias not in topics:
+            continue
+        kw, bad = {}, 0
+        frame = "ned"
+        if t_att in topics:
+            d = decode_topic(scan, t_att, S.QUATERNION_STAMPED, "reference")
+            k = _ordered(d, "reference_attitude", notes, scan.path, t_att)
+            q = _xyzw_to_wxyz(d["quaternion"][k])
+            n = np.linalg.norm(q, axis=1)
+            ok = np.isfinite(n) & (np.abs(n - 1.0) < TRUTH_QUAT_NORM_TOL)
+            bad += int((~ok).sum())
+            if ok.any():
+                ids = sorted(set(d["frame_id"][k][ok].tolist()))
+                frame = ids[0] if len(ids) == 1 else repr(ids)
+                kw.update(attitude_t_ns=d["stamp_ns"][k][ok], q_ref_body_wxyz=q[ok] / n[ok, None])
+        if t_bias in topics:
+            d = decode_topic(scan, t_bias, S.VECTOR3_STAMPED, "reference")
+            k = _ordered(d, "reference_bias", notes, scan.path, t_bias)
+            v = d["vector"][k]
+            ok = np.all(np.isfinite(v), axis=1)
+            bad += int((~ok).sum())
+            if ok.any():
+                kw.update(bias_t_ns=d["stamp_ns"][k][ok], gyro_bias_body_rad_s=v[ok])
+        notes["reference_invalid"] = bad
+        if not kw:
+            notes.setdefault("warnings", []).append(f"{scan.path}: reference topics under {prefix!r} hold no valid sample")
+            return None
+        if frame not in REFERENCE_FRAMES:
+            notes.setdefault("warnings", []).append(f"{scan.path}: topic {t_att!r}: expected frame_id one of "
+                                                    f"{REFERENCE_FRAMES}, got {frame!r}: reference ignored")
+            return None
+        return Reference(name=name, frame=frame, **kw)
+    return None
+
+
+def read_reference_only(path) -> Optional[Reference]:
+    """Only the reference series of a log (``Measurements.reference``), without the sensors."""
+    return _read_reference(scan_mcap(path), {})
+
+
 def _read_gnss(scan: McapScan, topic: str, notes: dict) -> Optional[GnssTrack]:
     d = decode_topic(scan, topic, S.NAV_SAT_FIX, "gnss")
     keep = _ordered(d, "gnss", notes, scan.path, topic)
@@ -779,8 +826,9 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
         notes["scenario"] = meta["scenario"]
     gnss = _read_gnss(scan, gnss_topic_, notes) if gnss_topic_ else None
     truth = _read_truth(scan, notes)
+    reference = _read_reference(scan, notes)
     return Measurements(gyro_t_ns=gyro_t_ns, omega_body_rad_s=omega, mag_t_ns=mag_t_ns, b_body_T=b_body_T,
-                        accel_body_m_s2=accel, site=site_, orbit=orbit, gnss=gnss, truth=truth,
+                        accel_body_m_s2=accel, site=site_, orbit=orbit, gnss=gnss, truth=truth, reference=reference,
                         source=scan.path, sensor_profile=dict(meta.get("sensor_profile", {})), notes=notes)
 
 

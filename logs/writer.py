@@ -365,6 +365,17 @@ def write_log(path, meas: Measurements, *, metadata: Optional[dict] = None) -> N
                           vector=tr.gyro_bias_body_rad_s)
             if tr.field_t_ns is not None:
                 out.topic(S.TOPIC_TRUTH_FIELD, S.VECTOR3_STAMPED, tr.field_t_ns, tr.frame, vector=tr.b_ref_T)
+        if meas.reference is not None:
+            ref = meas.reference
+            prefix = next((p for p, n in S.REFERENCE_SOURCES.items() if n == ref.name), None)
+            if prefix is None:
+                raise ConfigError(f"reference {ref.name!r}: expected one of the names {list(S.REFERENCE_SOURCES.values())}")
+            if ref.attitude_t_ns is not None:
+                out.topic(prefix + S.REFERENCE_ATTITUDE, S.QUATERNION_STAMPED, ref.attitude_t_ns, ref.frame,
+                          quaternion=_ros_xyzw(ref.q_ref_body_wxyz))
+            if ref.bias_t_ns is not None:
+                out.topic(prefix + S.REFERENCE_GYRO_BIAS, S.VECTOR3_STAMPED, ref.bias_t_ns, S.BODY_FRAME_ID,
+                          vector=ref.gyro_bias_body_rad_s)
         for name, values in records:
             out.add_metadata(name, values)
         out.finish()

@@ -78,14 +78,10 @@ def broad_rmse_deg(trial, q_wxyz: np.ndarray) -> float:
 
 
 def tilt_heading_deg(est, ref_t_ns, ref_q_wxyz, frame="ned"):
-    """Per estimate epoch: tilt difference (angle between the two body-frame 'down' directions) and
-    heading difference (ZYX yaw, wrapped) against a reference attitude (slerped)."""
-    R_ref, inside = truth_attitude_at(Truth(frame=frame, attitude_t_ns=ref_t_ns, q_ref_body_wxyz=ref_q_wxyz), est.t_ns)
-    R_est = frames.quat_wxyz_to_rotation(est.q_ref_body_wxyz)
-    ue, ur = R_est.inv().apply([0.0, 0.0, 1.0]), R_ref.inv().apply([0.0, 0.0, 1.0])
-    tilt = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", ue, ur), -1.0, 1.0)))
-    dh = (R_est.as_euler("ZYX")[:, 0] - R_ref.as_euler("ZYX")[:, 0] + math.pi) % (2 * math.pi) - math.pi
-    return tilt[inside], np.degrees(dh[inside])
+    """fusion.metrics.tilt_heading_deg's tilt and heading differences (what `fusion compare` reports)."""
+    from fusion.metrics import tilt_heading_deg as th
+    tilt, dh, _, _ = th(est, ref_t_ns, ref_q_wxyz, frame)
+    return tilt, dh
 
 
 def _rms(x) -> float:
@@ -210,6 +206,27 @@ def test_px4_small_log_tilt_agrees_and_the_magnetometer_is_flagged(px4_logs):
     assert _rms(tilt) < 0.5
     assert any("dip measured against gravity" in w for w in est.diagnostics["warnings"])
     assert abs(db[0]) < 5e-4                             # the x bias, the one EKF2 had settled
+
+
+def test_px4_compare_sets_our_estimate_beside_ekf2(px4_logs, tmp_path, capsys):
+    """`fusion compare` on an imported PX4 log: the second table is EKF2's /px4/* topics against ours."""
+    _, meas, _ = px4_logs["sample_px4_events.ulg"]
+    js = tmp_path / "c.json"
+    out = _run(["compare", meas.source, "--estimators", "batch,mekf", "--keyframe-dt", str(KEYFRAME_DT_S),
+                "--mag-model", "yaw", "--json", str(js)], capsys)
+    assert "Against PX4 EKF2 (onboard)" in out
+    rows = {r["estimator"]: r for r in json.loads(js.read_text())["rows"]}
+    for name in ("batch", "mekf"):
+        ref = rows[name]["reference"]
+        print(f"\nPX4 SITL compare {name} vs EKF2: tilt RMS {ref['tilt_diff_rms_deg']:.3f} deg, heading mean "
+              f"{ref['heading_diff_mean_deg']:+.2f} RMS {ref['heading_diff_rms_deg']:.2f} deg, bias diff "
+              f"{np.round(ref['bias_diff_final_deg_h'], 1)} deg/h")
+        # measured 0.09 / 0.09 deg tilt and 0.23 / 0.36 deg heading RMS; bounds: a few times that, well
+        # below what a wrong frame convention gives (tens of degrees)
+        assert ref["tilt_diff_rms_deg"] < 0.5 and ref["heading_diff_rms_deg"] < 1.5
+        # the bias is weakly observable in 32 s: our final 1-sigma is 15 / 15 / 31 deg/h (batch), so the
+        # difference to EKF2's is bounded at 4 of those sigmas (measured 4.5 / -7.3 / -35.8 deg/h)
+        assert np.all(np.abs(ref["bias_diff_final_deg_h"]) < 4 * np.array([15.0, 15.0, 31.0]))
 
 
 # ----------------------------------------------------------------------------- ROS 2 MCAP end to end

@@ -47,8 +47,8 @@ from . import (ExtraTopic, Imported, S, check_imported, format_utc, parse_utc_ns
 T_PER_GAUSS = 1e-4
 UTC_PLAUSIBLE_US = 946_684_800_000_000          # 2000-01-01 in microseconds: later header stamps are UTC
 RELATIVE_TIMESTAMP_INVALID = 2147483647         # PX4's marker for "no sample" in *_timestamp_relative
-TOPIC_PX4_ATTITUDE = "/px4/attitude"
-TOPIC_PX4_GYRO_BIAS = "/px4/gyro_bias"
+TOPIC_PX4_ATTITUDE = "/px4/" + S.REFERENCE_ATTITUDE      # read back as Measurements.reference
+TOPIC_PX4_GYRO_BIAS = "/px4/" + S.REFERENCE_GYRO_BIAS
 _TOPICS = ["sensor_combined", "vehicle_magnetometer", "vehicle_gps_position", "sensor_gps", "vehicle_attitude",
            "estimator_sensor_bias", "estimator_states", "vehicle_attitude_groundtruth"]
 
@@ -263,17 +263,13 @@ def read_px4(path, *, start_utc: Optional[str] = None, site: Optional[Site] = No
 
 def read_reference(path) -> dict:
     """The ``/px4/attitude`` and ``/px4/gyro_bias`` reference topics of an imported log:
-    ``{'attitude': (t_ns, q_ned_body_wxyz), 'gyro_bias': (t_ns, bias_body_rad_s)}`` (absent keys left out)."""
-    from ..reader import _ordered, decode_topic, scan_mcap
-    scan = scan_mcap(path)
-    topics = scan.topics()
+    ``{'attitude': (t_ns, q_ned_body_wxyz), 'gyro_bias': (t_ns, bias_body_rad_s)}`` (absent keys left out).
+    The same series as ``logs.reader.read_log(path).reference``."""
+    from ..reader import read_reference_only
+    ref = read_reference_only(path)
     out = {}
-    if TOPIC_PX4_ATTITUDE in topics:
-        d = decode_topic(scan, TOPIC_PX4_ATTITUDE, S.QUATERNION_STAMPED, "reference")
-        k = _ordered(d, "reference", {})
-        out["attitude"] = (d["stamp_ns"][k], np.ascontiguousarray(d["quaternion"][k][:, [3, 0, 1, 2]]))
-    if TOPIC_PX4_GYRO_BIAS in topics:
-        d = decode_topic(scan, TOPIC_PX4_GYRO_BIAS, S.VECTOR3_STAMPED, "reference")
-        k = _ordered(d, "reference", {})
-        out["gyro_bias"] = (d["stamp_ns"][k], np.ascontiguousarray(d["vector"][k]))
+    if ref is not None and ref.attitude_t_ns is not None:
+        out["attitude"] = (ref.attitude_t_ns, ref.q_ref_body_wxyz)
+    if ref is not None and ref.bias_t_ns is not None:
+        out["gyro_bias"] = (ref.bias_t_ns, ref.gyro_bias_body_rad_s)
     return out
