@@ -270,6 +270,9 @@ def cmd_run(args) -> int:
         raise ConfigError(f"-o {out}: expected an output different from the input log, got the input itself")
     if not out.parent.exists():
         raise ConfigError(f"-o {out}: expected an existing output folder, got none at {out.parent}")
+    if getattr(args, "stream", False):
+        from fusion.replay import run_streamed
+        return run_streamed(args)
     meas = _read_for_run(args)
     config, _ = _estimator_config(meas, args)
     with _Progress(f"{args.estimator}") as prog:
@@ -480,6 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None, metavar="SUMMARY.json", help="write the summary as JSON ('-' for stdout)")
     s.add_argument("--strict", action="store_true", help="exit non-zero when iSAM2 and the MEKF disagree by > 5 sigma")
     s.add_argument("--no-check", action="store_true", help="skip the MEKF run beside isam2")
+    s.add_argument("--stream", action="store_true",
+                   help="fixed-lag only: read and write the log part by part in bounded memory (day-long logs); "
+                        "the output holds the estimates only, the input is not copied into it")
     s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("compare", help="run every estimator on one log and print one table (and plots)")

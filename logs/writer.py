@@ -144,16 +144,27 @@ class _McapFile:
         self.metadata: list[tuple[str, dict]] = []
         self.attachments: list[Attachment] = []
         self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[tuple, int] = {}
         self._pos = 0
+        self._begun = False
+        self._chunk_indexes: list = []
+        self._counts: dict = {}
+        self._t_min: Optional[int] = None
+        self._t_max: Optional[int] = None
+        self._n_messages = 0
 
     # -- registration -------------------------------------------------------------------------
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         self.schemas.append(Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data))
+        if self._begun:
+            self._write(_record_bytes(self.schemas[-1]))
         return len(self.schemas)
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
         self.channels.append(Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
                                      schema_id=schema_id, metadata=dict(metadata or {})))
+        if self._begun:                   # streaming: a channel first seen after the start goes out now
+            self._write(_record_bytes(self.channels[-1]))
         return len(self.channels)
 
     def our_schema(self, schema_name: str) -> int:
@@ -169,8 +180,13 @@ class _McapFile:
             payloads = S.encode(schema_name, stamp_ns, frame_id, **fields)
         except ValueError as exc:
             raise ConfigError(f"topic {topic!r}: {exc}") from None
-        channel_id = self.register_channel(topic, S.MESSAGE_ENCODING, self.our_schema(schema_name))
-        self.series.append(_Series(channel_id, stamp_ns, payloads))
+        key = (topic, schema_name)
+        if key not in self._channel_ids:          # the same topic again (a streamed flush): same channel
+            self._channel_ids[key] = self.register_channel(topic, S.MESSAGE_ENCODING, self.our_schema(schema_name))
+        channel_id = self._channel_ids[key]
+        seq = np.arange(len(payloads)) + self._counts.get(channel_id, 0) \
+            + sum(len(x.payloads) for x in self.series if x.channel_id == channel_id)
+        self.series.append(_Series(channel_id, stamp_ns, payloads, sequence=seq))
 
     def add_metadata(self, name: str, values: dict) -> None:
         self.metadata.append((name, dict(values)))
@@ -182,12 +198,34 @@ class _McapFile:
         self._pos += len(data)
         return start
 
-    def finish(self) -> None:
+    def begin(self) -> None:
+        """Magic, Header, and the Schema and Channel records registered so far (once)."""
+        if self._begun:
+            return
         self._write(MCAP_MAGIC)
         self._write(_record_bytes(Header(profile=self.profile, library=LIBRARY)))
         for record in self.schemas + self.channels:
             self._write(_record_bytes(record))
-        chunk_indexes, counts, t_min, t_max, n_messages = self._write_chunks()
+        self._begun = True
+
+    def flush(self) -> None:
+        """Write the messages collected so far as chunks and forget them (streamed output: memory
+        stays bounded by what is collected between two flushes)."""
+        self.begin()
+        chunk_indexes, counts, t_min, t_max, n = self._write_chunks()
+        self.series = []
+        self._chunk_indexes += chunk_indexes
+        for cid, c in counts.items():
+            self._counts[cid] = self._counts.get(cid, 0) + c
+        if n:
+            self._t_min = t_min if self._t_min is None else min(self._t_min, t_min)
+            self._t_max = t_max if self._t_max is None else max(self._t_max, t_max)
+            self._n_messages += n
+
+    def finish(self) -> None:
+        self.flush()
+        chunk_indexes, counts, n_messages = self._chunk_indexes, self._counts, self._n_messages
+        t_min, t_max = (self._t_min or 0), (self._t_max or 0)
         attachment_indexes = []
         for att in self.attachments:
             data = _record_bytes(att)
@@ -405,24 +443,83 @@ def write_fused(path, est: Estimate, *, copy_from: Optional[str] = None) -> None
         out = _McapFile(stream, profile=(scan.header.profile if scan is not None and scan.header else S.PROFILE))
         if scan is not None:
             _copy_input(out, scan)
-        q_xyzw = _ros_xyzw(est.q_ref_body_wxyz)
-        omega = est.omega_body_rad_s if est.omega_body_rad_s is not None else np.zeros((k, 3))
-        out.topic(S.TOPIC_FUSED_IMU, S.IMU, est.t_ns, est.frame,
-                  orientation=q_xyzw, orientation_covariance=np.asarray(est.cov_att_rad2).reshape(k, 9),
-                  angular_velocity=omega, angular_velocity_covariance=_unknown_cov(k),
-                  linear_acceleration_covariance=_unknown_cov(k))
-        out.topic(S.TOPIC_FUSED_BIAS, S.VECTOR3_STAMPED, est.t_ns, S.BODY_FRAME_ID, vector=est.gyro_bias_body_rad_s)
-        var = np.diagonal(np.asarray(est.cov_bias_rad2_s2), axis1=1, axis2=2)
-        sigma = np.sqrt(np.where(var >= 0.0, var, np.nan))      # a negative variance shows as NaN
-        out.topic(S.TOPIC_FUSED_BIAS_SIGMA, S.VECTOR3_STAMPED, est.t_ns, S.BODY_FRAME_ID, vector=sigma)
-        out.topic(S.TOPIC_TF, S.TF_MESSAGE, est.t_ns, est.frame, child_frame_id=S.BODY_FRAME_ID,
-                  rotation=q_xyzw)
+        _fused_topics(out, est.frame, est.t_ns, est.q_ref_body_wxyz, est.gyro_bias_body_rad_s, est.cov_att_rad2,
+                      est.cov_bias_rad2_s2, est.omega_body_rad_s)
         fusion_record = {"estimator": str(est.estimator), "frame": est.frame,
                          "has_omega": "true" if est.omega_body_rad_s is not None else "false"}
         if scan is not None and scan.truncated:
             fusion_record["input_truncated"] = "true"
         out.add_metadata("fusion", fusion_record)
         out.finish()
+
+
+def _fused_topics(out: _McapFile, frame: str, t_ns, q_ref_body_wxyz, gyro_bias_body_rad_s, cov_att_rad2,
+                  cov_bias_rad2_s2, omega_body_rad_s=None) -> None:
+    """The output topics (``logs/__init__``) of K estimate epochs."""
+    k = len(t_ns)
+    q_xyzw = _ros_xyzw(np.asarray(q_ref_body_wxyz))
+    omega = omega_body_rad_s if omega_body_rad_s is not None else np.zeros((k, 3))
+    out.topic(S.TOPIC_FUSED_IMU, S.IMU, t_ns, frame,
+              orientation=q_xyzw, orientation_covariance=np.asarray(cov_att_rad2).reshape(k, 9),
+              angular_velocity=omega, angular_velocity_covariance=_unknown_cov(k),
+              linear_acceleration_covariance=_unknown_cov(k))
+    out.topic(S.TOPIC_FUSED_BIAS, S.VECTOR3_STAMPED, t_ns, S.BODY_FRAME_ID, vector=gyro_bias_body_rad_s)
+    var = np.diagonal(np.asarray(cov_bias_rad2_s2), axis1=1, axis2=2)
+    sigma = np.sqrt(np.where(var >= 0.0, var, np.nan))      # a negative variance shows as NaN
+    out.topic(S.TOPIC_FUSED_BIAS_SIGMA, S.VECTOR3_STAMPED, t_ns, S.BODY_FRAME_ID, vector=sigma)
+    out.topic(S.TOPIC_TF, S.TF_MESSAGE, t_ns, frame, child_frame_id=S.BODY_FRAME_ID, rotation=q_xyzw)
+
+
+class FusedStreamWriter:
+    """``write_fused``'s output topics written as the estimates come (a day-long run keeps no history):
+    ``append`` one epoch at a time; every ``flush_every`` epochs they go out as chunks. The file is
+    built under a temporary name in the target folder and renamed into place by ``close()`` (atomic,
+    as every output); ``abort()`` (or an exception) leaves nothing at ``path``. No input messages are
+    copied (``write_fused(copy_from=...)`` would need the whole input)."""
+
+    def __init__(self, path, estimator: str, frame: str, *, flush_every: int = 3600):
+        if frame not in REFERENCE_FRAMES:
+            raise ConfigError(f"estimate frame: expected one of {REFERENCE_FRAMES}, got {frame!r}")
+        self.path, self.estimator, self.frame, self.flush_every = os.fspath(path), estimator, frame, int(flush_every)
+        self._cm = atomic_output(path)
+        self._out = _McapFile(self._cm.__enter__())
+        self._rows: list = []
+        self.epochs = 0
+        self._open = True
+
+    def append(self, t_ns: int, q_ref_body_wxyz, gyro_bias_body_rad_s, cov_att_rad2, cov_bias_rad2_s2,
+               omega_body_rad_s=None) -> None:
+        self._rows.append((int(t_ns), np.asarray(q_ref_body_wxyz, float), np.asarray(gyro_bias_body_rad_s, float),
+                           np.asarray(cov_att_rad2, float), np.asarray(cov_bias_rad2_s2, float),
+                           np.zeros(3) if omega_body_rad_s is None else np.asarray(omega_body_rad_s, float)))
+        self.epochs += 1
+        if len(self._rows) >= self.flush_every:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._rows:
+            return
+        cols = list(zip(*self._rows))
+        self._rows = []
+        _fused_topics(self._out, self.frame, np.array(cols[0], dtype=np.int64), np.stack(cols[1]),
+                      np.stack(cols[2]), np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]))
+        self._out.flush()
+
+    def close(self) -> str:
+        """Finish the file and rename it into place; returns the path."""
+        self._flush()
+        self._out.add_metadata("fusion", {"estimator": str(self.estimator), "frame": self.frame,
+                                          "has_omega": "true", "streamed": "true"})
+        self._out.finish()
+        self._open = False
+        self._cm.__exit__(None, None, None)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial file (nothing is left at ``path``)."""
+        if self._open:
+            self._open = False
+            self._cm.__exit__(RuntimeError, RuntimeError("aborted"), None)
 
 
 def _copy_input(out: _McapFile, scan) -> None:

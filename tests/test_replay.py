@@ -1,0 +1,119 @@
+"""Bounded-memory replay (issue #10, resource bounds): ``logs.reader.LogStream`` reads a log part by part,
+``fusion.replay.StreamReplay`` cuts the parts into the live engine's blocks, and ``fusion run --stream``
+writes the estimates as they come (``logs.writer.FusedStreamWriter``).
+
+Equality is exact (same samples, same order, same float operations): the streamed path changes where
+the data sits in memory, not what is computed. The memory test compares peak traced allocations for
+two log lengths: bounded means independent of the length of the log."""
+from __future__ import annotations
+
+import json
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from fusion.cli import main
+from fusion.live import LogReplay
+from fusion.replay import StreamReplay
+from logs.reader import LogStream, read_fused, read_log
+
+
+@pytest.fixture(scope="module")
+def logs_(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay")
+    out = {}
+    for minutes in (10, 40):
+        p = d / f"orbit_{minutes}.mcap"
+        assert main(["simulate", "--scenario", "orbit", "--duration", str(60 * minutes), "--seed", "5", "-o", str(p)]) == 0
+        out[minutes] = p
+    return out
+
+
+def test_parts_hold_the_same_samples_as_read_log(logs_):
+    m = read_log(logs_[10])
+    st = LogStream(logs_[10], part_messages=5000)
+    parts = list(st.parts())
+    assert len(parts) > 5
+    # a part holds at most part_messages plus one chunk's messages (1 MiB chunks: < 5000 Imu messages)
+    assert max(len(p.gyro_t_ns) + len(p.mag_t_ns) + len(p.truth_t_ns if p.truth_t_ns is not None else [])
+               for p in parts) < 5000 + 5000
+    np.testing.assert_array_equal(np.concatenate([p.gyro_t_ns for p in parts]), m.gyro_t_ns)
+    np.testing.assert_array_equal(np.concatenate([p.omega_body_rad_s for p in parts]), m.omega_body_rad_s)
+    np.testing.assert_array_equal(np.concatenate([p.mag_t_ns for p in parts]), m.mag_t_ns)
+    np.testing.assert_array_equal(np.concatenate([p.b_body_T for p in parts]), m.b_body_T)
+    np.testing.assert_array_equal(np.concatenate([p.truth_t_ns for p in parts if p.truth_t_ns is not None]),
+                                  m.truth.attitude_t_ns)
+    assert st.notes["gyro_gap_count"] == m.notes["gyro_gap_count"] == 0 and st.notes["streamed"] is True
+
+
+def test_stream_blocks_equal_the_in_memory_replay(logs_):
+    m = read_log(logs_[10])
+    ref = list(LogReplay(m, "eci").blocks())
+    st = LogStream(logs_[10], part_messages=3000)
+    parts = st.parts()
+    first = next(parts)
+    got = list(StreamReplay(st, "eci", first_part=first, parts=parts).blocks())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert (a.t_start_ns, a.t_end_ns) == (b.t_start_ns, b.t_end_ns)
+        for k in ("gyro_t_ns", "omega_body_rad_s", "mag_t_ns", "b_body_T", "truth_t_ns", "truth_q_ref_body_wxyz",
+                  "truth_bias_t_ns", "truth_bias_body_rad_s"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+
+
+def test_run_stream_equals_the_fixed_lag_run(logs_, tmp_path, capsys):
+    src = logs_[10]
+    assert main(["run", str(src), "--estimator", "fixed-lag", "-o", str(tmp_path / "a.mcap")]) == 0
+    assert main(["run", str(src), "--estimator", "fixed-lag", "--stream", "-o", str(tmp_path / "b.mcap"),
+                 "--json", str(tmp_path / "b.json")]) == 0
+    capsys.readouterr()
+    a, b = read_fused(tmp_path / "a.mcap"), read_fused(tmp_path / "b.mcap")
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    np.testing.assert_array_equal(a.q_ref_body_wxyz, b.q_ref_body_wxyz)
+    np.testing.assert_array_equal(a.gyro_bias_body_rad_s, b.gyro_bias_body_rad_s)
+    np.testing.assert_array_equal(a.cov_att_rad2, b.cov_att_rad2)
+    s = json.loads((tmp_path / "b.json").read_text())
+    assert s["record_epochs"] == len(a.t_ns) and s["reader_notes"]["streamed"] is True
+
+
+def test_run_stream_refuses_what_needs_the_whole_log(logs_, tmp_path, capsys):
+    assert main(["run", str(logs_[10]), "--stream", "-o", str(tmp_path / "x.mcap")]) == 2      # default isam2
+    assert "expected --estimator fixed-lag" in capsys.readouterr().err
+    assert main(["run", str(logs_[10]), "--estimator", "fixed-lag", "--stream", "--noise-from-log",
+                 "-o", str(tmp_path / "x.mcap")]) == 2
+    assert "needs the whole log" in capsys.readouterr().err
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def _peak_traced_mib(fn) -> float:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+
+
+def test_streamed_reading_memory_does_not_grow_with_the_log(logs_):
+    """4x the log: read_log's peak grows about 4x (it holds every sample); the stream's stays (it holds
+    one part). Bound 1.5x: the parts are the same size, and the only length-dependent state is counters."""
+    def stream(p):
+        for _ in LogStream(p, part_messages=20_000).parts():
+            pass
+    s10, s40 = _peak_traced_mib(lambda: stream(logs_[10])), _peak_traced_mib(lambda: stream(logs_[40]))
+    r10, r40 = _peak_traced_mib(lambda: read_log(logs_[10])), _peak_traced_mib(lambda: read_log(logs_[40]))
+    print(f"\npeak traced MiB: stream {s10:.1f} -> {s40:.1f}; read_log {r10:.1f} -> {r40:.1f}")
+    assert s40 < 1.5 * s10
+    assert r40 > 3.0 * r10          # the contrast: the in-memory reader does grow with the log
+
+
+def test_truncated_log_streams_up_to_the_damage(logs_, tmp_path):
+    src = logs_[10].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src[: len(src) // 2])
+    m = read_log(cut)
+    st = LogStream(cut, part_messages=20_000)
+    g = np.concatenate([p.gyro_t_ns for p in st.parts()])
+    np.testing.assert_array_equal(g, m.gyro_t_ns)           # the same intact part as read_log keeps
+    assert st.notes["truncated"] and any("truncated" in w for w in st.notes["warnings"])
