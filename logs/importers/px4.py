@@ -17,7 +17,8 @@ Topics read (instance ``multi_id == 0`` of each, as PX4's own tools do):
 - ``estimator_sensor_bias``: ``gyro_bias[0..2]`` rad/s -> ``/px4/gyro_bias`` Vector3Stamped (body);
   else ``estimator_states.states[10..12]``: rad/s in PX4 >= v1.14; older EKF2 kept a delta-angle bias
   (rad per filter step), divided here by the filter period ``EKF2_PREDICT_US`` (default 10 ms) when
-  ``ver_sw_release`` says < v1.14 (recorded in the ``import`` record).
+  ``ver_sw_release`` says < v1.14 (recorded in the ``import`` record; a log without a version is taken
+  as rad/s, with a warning).
 - ``vehicle_attitude_groundtruth`` (simulated logs): ``q`` -> ``/truth/attitude`` (frame 'ned').
 
 Frames: PX4's body frame is FRD (x forward, y right, z down) and its navigation frame NED; our
@@ -231,8 +232,14 @@ def read_px4(path, *, start_utc: Optional[str] = None, site: Optional[Site] = No
                 b = b / period_s
                 record["px4_gyro_bias"] = (f"estimator_states.states[10:13] / {period_s:g} s (delta-angle bias of "
                                            f"EKF2 before v1.14; log v{ver[0]}.{ver[1]})")
-            else:
+            elif ver is not None:
                 record["px4_gyro_bias"] = "estimator_states.states[10:13] (rad/s, EKF2 v1.14 and later)"
+            else:
+                record["px4_gyro_bias"] = ("estimator_states.states[10:13] taken as rad/s (no ver_sw_release: "
+                                           "the PX4 version, and so the unit, is unknown)")
+                warnings.append("no PX4 version in the log (ver_sw_release): /px4/gyro_bias is estimator_states."
+                                "states[10:13] taken as rad/s; before PX4 v1.14 EKF2 logged a delta-angle bias "
+                                "there, smaller by the filter period EKF2_PREDICT_US (~100 times)")
     if b is not None:
         ok = _increasing(t_b) & np.all(np.isfinite(b), axis=1)
         extra.append(ExtraTopic(TOPIC_PX4_GYRO_BIAS, S.VECTOR3_STAMPED, ns(t_b[ok]), S.BODY_FRAME_ID,
