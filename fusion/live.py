@@ -68,6 +68,15 @@ Dropped messages are those the estimator cannot use, as ``graph.build_problem`` 
 magnetometer rows with NaN, magnetometer samples outside the gyro span) plus out-of-order or repeated
 stamps and the reader's duplicates.
 
+Magnetic-disturbance gates, counted apart in the summary's ``gated``: the magnitude gate of
+``build_problem`` compares each sample's |B| / |B_ref| with the WHOLE log's median, which a stream does
+not have; here the causal twin (``fusion.estimators.gates.CausalMagnitudeGate``: the running median of
+the last 300 s of accepted samples, a 50-sample warm-up without gating, a fresh start when a new level
+has lasted as long as that window) gates samples as they arrive (``mag_gated``, the same key); the
+innovation gate and the Huber loss are the graph builder's own (``mag_innovation_gated``). On data
+that neither gate touches (clean logs), and when both gate the same samples (a disturbance much
+shorter than the log), a ``--speed max`` replay still equals ``fusion run``.
+
 Bounded memory in fixed-lag mode: ``StreamProblem`` forgets rows behind the newest interval, the
 ``IncrementalGraph`` result lists are drained after every update, latency percentiles come from a
 fixed histogram, and truth is kept for two blocks. ``--estimator isam2`` keeps the full history
@@ -258,7 +267,11 @@ class StreamProblem:
         self._last_mag: Optional[int] = None
         self._early_mag: list = []                 # magnetometer rows before the first gyro sample
         self.counts = {"gyro_samples": 0, "gyro_nan_dropped": 0, "mag_samples": 0, "gyro_out_of_order": 0,
-                       "mag_out_of_order": 0, "mag_nan_skipped": 0, "mag_outside_gyro_span": 0}
+                       "mag_out_of_order": 0, "mag_nan_skipped": 0, "mag_outside_gyro_span": 0, "mag_gated": 0,
+                       "mag_magnitude_gate_reopened": 0}
+        # the magnitude gate of build_problem cannot use a whole-log median here: its causal twin
+        from fusion.estimators.gates import CausalMagnitudeGate
+        self.mag_gate = CausalMagnitudeGate(getattr(config, "mag_gate_fraction", 0.0))
 
     # -- what GraphBuilder / IncrementalGraph read -----------------------------------------------
     @property
@@ -329,9 +342,13 @@ class StreamProblem:
     def _append_mag(self, t, b, r) -> None:
         inside = t >= self.t0_ns
         self.counts["mag_outside_gyro_span"] += int((~inside).sum())
-        self.mag_t_ns.append(t[inside])
-        self.b_body_T.append(b[inside])
-        self.b_ref_T.append(r[inside])
+        t, b, r = t[inside], b[inside], r[inside]
+        keep = self.mag_gate.keep(t, b, r)          # magnitude gate, sample by sample (estimators/gates.py)
+        self.counts["mag_gated"] += int((~keep).sum())
+        self.counts["mag_magnitude_gate_reopened"] = self.mag_gate.reopened
+        self.mag_t_ns.append(t[keep])
+        self.b_body_T.append(b[keep])
+        self.b_ref_T.append(r[keep])
 
     # -- keyframes -------------------------------------------------------------------------------
     def start_keyframes(self, step: int) -> None:
@@ -1009,6 +1026,7 @@ class LiveSummary:
     truth: Optional[dict]
     record: Optional[str] = None
     record_epochs: int = 0
+    gated: Optional[dict] = None   # magnetometer samples gated: mag_gated (magnitude), mag_innovation_gated, ...
 
     def format(self) -> str:
         rows = [("source", self.source),
@@ -1041,6 +1059,8 @@ class LiveSummary:
         n_drop = sum(self.dropped.values())
         detail = ", ".join(f"{k} {v}" for k, v in self.dropped.items() if v)
         rows.append(("dropped", f"{n_drop} messages" + (f" ({detail})" if detail else "")))
+        if self.gated:
+            rows.append(("gated", ", ".join(f"{k} {v}" for k, v in self.gated.items())))
         f = self.final
         if f is not None:
             sig_att = np.sqrt(np.maximum(np.diag(f.cov_att_ref_rad2), 0.0)) * RAD2DEG
@@ -1279,6 +1299,14 @@ class LiveSession:
         out.update(self.reader_dropped)
         return out
 
+    def gated(self) -> dict:
+        """Magnetometer samples the disturbance gates kept out (received, not dropped)."""
+        c = self.estimator.prob.counts
+        return {"mag_gated": int(c.get("mag_gated", 0)),
+                "mag_innovation_gated": int(c.get("mag_innovation_gated", 0)),
+                "mag_magnitude_gate_reopened": int(c.get("mag_magnitude_gate_reopened", 0)),
+                "mag_gate_reopened": int(c.get("mag_gate_reopened", 0))}
+
     def status(self) -> LiveStatus:
         est = self.estimator
         return LiveStatus(
@@ -1361,7 +1389,8 @@ class LiveSession:
             late_messages=self.late_messages, late_messages_catch_up=self.late_messages_catch_up,
             behind_episodes=self.behind_episodes, max_behind_s=self.max_behind_s, messages=self.messages,
             dropped=self.dropped(), latency=self.latency.summary_ms(), solver_latency=self.solver_latency.summary_ms(),
-            align_ms=self.align_ms, alignment_method=None if al is None else al.method, final=self.last, truth=truth)
+            align_ms=self.align_ms, alignment_method=None if al is None else al.method, final=self.last, truth=truth,
+            gated=self.gated())
 
 
 # ----------------------------------------------------------------------------- sinks

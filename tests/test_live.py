@@ -25,6 +25,7 @@ from fusion.cli import main as cli_main
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.field import default_frame
 from fusion.frames import quat_wxyz_to_rotation
+from fusion.metrics import attitude_error_ref_rad
 from fusion.simulate import get_gyro_profile, get_mag_profile, simulate
 from logs.reader import read_fused
 
@@ -134,6 +135,78 @@ def test_estimates_do_not_depend_on_how_the_stream_is_cut():
     angle_rad = (Rotation.from_matrix(R_got) * quat_wxyz_to_rotation(want.q_ref_body_wxyz).inv()).magnitude()
     assert angle_rad.max() < 1e-9
     np.testing.assert_allclose([u.gyro_bias_body_rad_s for u in rows], want.gyro_bias_body_rad_s, rtol=0, atol=1e-9)
+
+
+def _disturbed_orbit(seed=3):
+    """tests/test_robustness.py's disturbance: a body-fixed 20 uT offset (a magnetorquer) for 200 s."""
+    import dataclasses
+    meas = simulate("orbit", duration_s=1200.0, seed=seed)
+    t = (meas.mag_t_ns - meas.mag_t_ns[0]) * 1e-9
+    b = meas.b_body_T.copy()
+    b[(t > 500.0) & (t < 700.0)] += np.array([15e-6, -10e-6, 8e-6])
+    return dataclasses.replace(meas, b_body_T=b)
+
+
+def _live_run(meas, config, tmp_path):
+    rec = live.Recorder(str(tmp_path / "unused.mcap"), "fixed-lag", config.frame)
+    summary = live.LiveSession(live.LogReplay(meas, config.frame), config,
+                               live.LiveOptions(speed=None, estimator="fixed-lag"), sinks=[rec]).run()
+    est = rec.estimate()
+    err, _ = attitude_error_ref_rad(est, meas.truth)
+    t = (est.t_ns - est.t_ns[0]) * 1e-9
+    return summary, est, t, np.degrees(np.linalg.norm(err, axis=1))
+
+
+def test_live_magnitude_gate_is_causal_and_gates_a_disturbance(tmp_path):
+    meas = _disturbed_orbit()
+    config = config_from_profiles(get_gyro_profile("mpu6050"), get_mag_profile("hmc5883l"), 100.0, frame="eci",
+                                  lag_s=LAG_S)
+    summary, est, t, ang = _live_run(meas, config, tmp_path)
+    g = summary.gated
+    assert "gated" in summary.format() and "mag_gated" in summary.format()
+    # of the window's 2000 samples, those whose |B| moved by more than 25 % (measured 1092: the offset
+    # turns with the tumbling body, so about half the time it changes |B| by less); nothing outside it
+    assert 500 < g["mag_gated"] <= 2000 and g["mag_magnitude_gate_reopened"] == 0, g
+    # the disturbance is 200 s of a 300 s window of accepted samples: the running median stays the clean
+    # level, so the causal gate decides as the whole-log median does, and the live estimate is the
+    # offline fixed-lag filter's (which fusion run gives)
+    offline = get_estimator("fixed-lag")(meas, config)
+    assert g["mag_gated"] == offline.diagnostics["counts"]["mag_gated"]
+    _assert_same_estimates(est, offline.filtered if offline.filtered is not None else offline)
+    # bounded: the gyro alone would hold the attitude to ~0.3 deg over 200 s (bias ~2.5 deg/h, ARW); what
+    # remains comes from disturbed samples inside the magnitude gate that the innovation gate admits when it
+    # reopens after 30 s of rejections (measured max 1.24 deg). Without the magnitude gate (the live mode
+    # before it had one: innovation gate and Huber only) 2.61 deg; taken at face value 31 deg.
+    during = (t > 500.0) & (t < 800.0)
+    assert ang[during].max() < 2.0, ang[during].max()
+    _, _, t0, ang0 = _live_run(meas, config.replace(mag_gate_fraction=0.0), tmp_path)
+    assert ang0[(t0 > 500.0) & (t0 < 800.0)].max() > 1.5 * ang[during].max()
+    assert ang[t > 800.0].max() < 0.5                       # recovered (measured 0.12 deg)
+
+
+def test_causal_magnitude_gate_warm_up_reopening_and_memory():
+    from fusion.estimators.gates import CausalMagnitudeGate
+    rate_hz, ref = 10.0, np.array([[30e-6, 0.0, 40e-6]])          # |B_ref| = 50 uT
+    gate = CausalMagnitudeGate(0.25, window_s=300.0, max_samples=1000, min_samples=50)
+
+    def feed(t0_s, dur_s, scale):
+        t = np.round(np.arange(t0_s, t0_s + dur_s - 1e-9, 1.0 / rate_hz) * 1e9).astype(np.int64)
+        return gate.keep(t, np.repeat(ref * scale, len(t), axis=0), np.repeat(ref, len(t), axis=0))
+
+    # warm-up: a stream that starts 40 % off is accepted (nothing to compare with yet) ...
+    assert feed(0.0, 4.0, 1.4).all() and gate.center is None
+    assert feed(4.0, 10.0, 1.4).all() and gate.center == pytest.approx(1.4)
+    # ... and then the clean level is the outlier until the accepted 1.4 ratios are 300 s old (window_s;
+    # less the 5 s of the 50 warm-up samples): the window has run dry, warm-up restarts at the clean level
+    k = feed(14.0, 400.0, 1.0)
+    n_gated = int((~k).sum())
+    assert not k[:n_gated].any() and k[n_gated:].all() and gate.reopened == 1
+    assert 294.0 < n_gated / rate_hz <= 300.0, n_gated
+    assert gate.center == pytest.approx(1.0)
+    # a 30 % spike is gated, a 10 % one is not; memory stays at max_samples
+    assert not feed(414.0, 1.0, 1.3).any() and feed(415.0, 1.0, 1.1).all()
+    assert len(gate._sorted) <= 1000 and len(gate._fifo) <= 1000
+    assert CausalMagnitudeGate(0.0).keep(np.arange(3), ref.repeat(3, 0) * 9, ref.repeat(3, 0)).all()   # off
 
 
 def test_orbit_stream_is_the_simulated_orbit_in_continuous_blocks():

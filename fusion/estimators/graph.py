@@ -42,6 +42,7 @@ from factors import B, H, R
 from factors import bias_random_walk, gravity, gyro, heading, magnetometer, priors
 from fusion import field, frames
 from fusion.errors import EstimationError
+from fusion.estimators import gates
 from fusion.estimators.base import EstimatorConfig
 from fusion.types import Estimate, Measurements
 
@@ -65,6 +66,8 @@ class Problem:
     gravity_m_s2: float = gravity.G0_M_S2   # |g| the gravity gate compares against (normal gravity at the site)
     warnings: list = dataclasses.field(default_factory=list)
     gap_intervals: frozenset = frozenset()   # intervals k -> k+1 that span a gyro gap (not integrated)
+    gap_gyro_idx: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+                                         # gyro samples i followed by a gap (i -> i+1 not integrated; the MEKF's too)
     mag_dip_deg: float | None = None     # dip measured against gravity (ground logs with an accelerometer)
 
     @property
@@ -106,7 +109,7 @@ def build_problem(meas: Measurements, config: EstimatorConfig) -> Problem:
         kf_idx = np.append(kf_idx, n_gyro - 1)
     # gyro gaps: keyframes on both sides; the interval across is never integrated (the attitude restarts
     # from a new alignment after it; the bias random walk spans it)
-    gap_ns = max(config.gap_s, 10.0 * period_s) * 1e9
+    gap_ns = gyro_gap_threshold_s(config, period_s) * 1e9
     gap_at = np.nonzero(np.diff(gyro_t) > gap_ns)[0]          # gap between samples i and i+1
     if len(gap_at):
         kf_idx = np.union1d(kf_idx, np.concatenate([gap_at, gap_at + 1]))
@@ -144,9 +147,8 @@ def build_problem(meas: Measurements, config: EstimatorConfig) -> Problem:
     warnings += magnitude_warnings(meas.source or "measurements", b_body, b_ref)
     # magnetic disturbance gate (a nearby magnet, magnetorquers): the magnitude ratio to the reference
     # against the log's own median ratio, so that a global scale error (warned above) does not gate all
-    ratio = np.linalg.norm(b_body, axis=1) / np.linalg.norm(b_ref, axis=1)
-    gated = (np.abs(ratio / np.median(ratio) - 1.0) > config.mag_gate_fraction if config.mag_gate_fraction > 0
-             else np.zeros(len(ratio), bool))
+    # (fusion/estimators/gates.py; the live stream uses its causal twin there)
+    gated = gates.whole_log_gate(b_body, b_ref, config.mag_gate_fraction)
     counts["mag_gated"] = int(gated.sum())
     if gated.all():
         raise EstimationError(f"{meas.source or 'measurements'}: every magnetometer sample failed the magnitude "
@@ -180,7 +182,15 @@ def build_problem(meas: Measurements, config: EstimatorConfig) -> Problem:
     prob = Problem(int(kf_t[0]), kf_t, kf_idx, gyro_t, omega_all, mag_t, b_body, b_ref,
                    mag_kf, slices, counts, accel_all, g, warnings, None if dip is None else dip[0])
     prob.gap_intervals = gap_intervals
+    prob.gap_gyro_idx = gap_at.astype(np.int64)
     return prob
+
+
+def gyro_gap_threshold_s(config: EstimatorConfig, period_s: float) -> float:
+    """The one definition of a gyro gap (graph estimators and MEKF): two consecutive gyro stamps further
+    apart than ``config.gap_s`` and than 10 median periods. Nothing is integrated across a gap; the
+    attitude restarts from a new alignment after it."""
+    return max(config.gap_s, 10.0 * period_s)
 
 
 def with_declination(b_ref_T: np.ndarray, frame: str, declination_deg: float) -> np.ndarray:

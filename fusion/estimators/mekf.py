@@ -72,6 +72,16 @@ the scalar heading of the measured field in the estimated attitude against the r
     y = wrap(psi(R_hat b_meas) - psi(b_ref)) = g^T [v x] eps + w,   v = R_hat b_meas,
     g = d psi / d v,   w ~ N(0, (mag_sigma_T / |b_ref horizontal|)^2)
 
+Gyro gaps (``graph.gyro_gap_threshold_s``: stamps further apart than ``config.gap_s`` and 10 periods,
+the graph estimators' definition; magnetometer samples inside a gap are dropped by ``build_problem``):
+the held rate is NOT propagated across. At the first magnetometer epoch after the gap the filter
+restarts from the start-up alignment (the bank about the field, or TRIAD with gravity) with the gyro
+bias kept and its covariance grown by the random walk over the time since the last update,
+``P_bb + sigma_u^2 dt I``, and a zero attitude-bias cross-covariance; the bank is pruned, selected and
+replayed as at start-up (the replay back to the restart epoch, with that bias prior). Counted in
+``diagnostics['counts']['gyro_gap_restarts']`` and said in ``diagnostics['warnings']``. The compiled
+chunks end before such an epoch, so the per-sample loop has no gap check.
+
 NaN magnetometer rows and samples outside the gyro span are skipped (``diagnostics['counts']``). The
 graph's ``mag_model='heading'`` and ``hard_iron`` options are not modelled here (six states, 3-D field);
 ``diagnostics['not_modelled']`` lists them when the config asks for them.
@@ -676,19 +686,25 @@ class _Bank:
     events: list
 
 
-def _initial_bank(prob, meas: Measurements, config: EstimatorConfig, options: MEKFConfig) -> _Bank:
-    Pb = np.eye(3) * config.gyro_bias_prior_sigma_rad_s**2
+def _initial_bank(prob, meas: Measurements, config: EstimatorConfig, options: MEKFConfig, m_start: int = 0,
+                  start_kf: int = 0, b0=None, Pb=None) -> _Bank:
+    """The start-up alignment at magnetometer epoch ``m_start`` (keyframe ``start_kf`` for the gravity
+    TRIAD): the log's start, or the first epoch after a gyro gap, where the bias is carried over
+    (``b0``, ``Pb``) instead of starting from zero with the turn-on prior."""
+    if Pb is None:
+        Pb = np.eye(3) * config.gyro_bias_prior_sigma_rad_s**2
+    b0 = np.zeros(3) if b0 is None else np.asarray(b0, dtype=float)
     if meas.accel_body_m_s2 is not None and config.frame in ("ned", "enu"):
-        al = align(prob, meas, config)
+        al = align(prob, meas, config, start_kf=start_kf)
         if al.method == "triad-gravity-mag":
             R0 = al.R_ref_body0
             P = np.zeros((1, 6, 6))
             P[0, :3, :3] = al.cov_ref_rad2
             P[0, 3:, 3:] = Pb
             q = frames.rotation_to_quat_wxyz(Rotation.from_matrix(R0))[None]
-            return _Bank(q, np.zeros((1, 3)), P, np.zeros(1), np.zeros(1, dtype=int), al.method, [])
+            return _Bank(q, b0[None].copy(), P, np.zeros(1), np.zeros(1, dtype=int), al.method, [])
     from factors.priors import align_single_vector
-    b_ref0, b_body0 = prob.b_ref_T[0], prob.b_body_T[0]
+    b_ref0, b_body0 = prob.b_ref_T[m_start], prob.b_body_T[m_start]
     u = b_ref0 / np.linalg.norm(b_ref0)
     R0 = align_single_vector(b_ref0, b_body0)
     n = int(options.n_hypotheses)
@@ -703,7 +719,40 @@ def _initial_bank(prob, meas: Measurements, config: EstimatorConfig, options: ME
         P[3:, 3:] = Pb
         Ps.append(P)
     method = "single-vector" if n == 1 else f"bank-{n}-about-field"
-    return _Bank(np.array(qs), np.zeros((n, 3)), np.array(Ps), np.zeros(n), np.arange(n), method, [])
+    return _Bank(np.array(qs), np.tile(b0, (n, 1)), np.array(Ps), np.zeros(n), np.arange(n), method, [])
+
+
+def _gap_restart_epochs(prob, mag_t: np.ndarray) -> np.ndarray:
+    """Magnetometer epochs at which the filter restarts: the first epoch after each gyro gap
+    (``prob.gap_gyro_idx``, ``graph.gyro_gap_threshold_s``) that the filter would otherwise cross, i.e.
+    after its first epoch and before the end. Samples inside a gap were dropped by build_problem."""
+    gaps = np.asarray(getattr(prob, "gap_gyro_idx", ()), dtype=np.int64)
+    if len(gaps) == 0:
+        return np.zeros(0, dtype=np.int64)
+    t_after = np.asarray(prob.gyro_t_ns)[gaps + 1]
+    m = np.searchsorted(mag_t, t_after, side="left")
+    return np.unique(m[(t_after > mag_t[0]) & (m > 0) & (m < len(mag_t))])
+
+
+def _restart_after_gap(bank: _Bank, prob, meas, config: EstimatorConfig, options: MEKFConfig, mag_t, m: int,
+                       rw2: float) -> _Bank:
+    """A gyro gap ends before epoch m: nothing measured the rotation across it, so the attitude is not
+    propagated with the held rate; a new start-up alignment at epoch m replaces it (the bank about the
+    field, or TRIAD with gravity). The best hypothesis's gyro bias is kept, its covariance grown by the
+    random walk over the time since the last update (rw2 * dt, the gap and the bit either side); the
+    attitude-bias cross-covariance restarts at zero (the new attitude comes from new measurements)."""
+    best = int(np.argmin(bank.J))
+    dt_s = (int(mag_t[m]) - int(mag_t[m - 1])) * 1e-9
+    Pb = bank.P[best, 3:, 3:] + rw2 * dt_s * np.eye(3)
+    # the keyframe at or before epoch m: the one on the first gyro sample after the gap (build_problem puts
+    # keyframes on both sides of a gap), where graph.align's TRIAD reads the accelerometer
+    start_kf = max(int(np.searchsorted(prob.kf_t_ns, mag_t[m], side="right")) - 1, 0)
+    new = _initial_bank(prob, meas, config, options, m_start=m, start_kf=start_kf, b0=bank.b[best],
+                        Pb=0.5 * (Pb + Pb.T))
+    new.events = bank.events
+    new.events.append({"t_s": (int(mag_t[m]) - int(mag_t[0])) * 1e-9, "hypothesis": int(bank.ids[best]),
+                       "action": "restarted after gyro gap", "dt_s": dt_s})
+    return new
 
 
 def _quat_rel_rotvec(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
@@ -759,8 +808,10 @@ def _bank_decide(bank: _Bank, t_s: float, options: MEKFConfig) -> None:
 
 
 def _replay(bank: _Bank, config: EstimatorConfig, options: MEKFConfig, gyro_t, omega, mag_t, b_meas, b_ref,
-            m_end: int, run, noise, i0: int, t_cur: int):
-    """Relinearised restart once the bank has one hypothesis left at epoch m_end - 1.
+            m_end: int, run, noise, i0: int, t_cur: int, m_start: int = 0, Pb0=None):
+    """Relinearised restart once the bank has one hypothesis left at epoch m_end - 1 (the bank started at
+    epoch ``m_start`` with gyro sample ``i0`` held: the log's start, or the restart after a gyro gap,
+    whose carried-over bias covariance ``Pb0`` is the replay's bias prior).
 
     The winner's attitude is carried back to the first epoch with its bias (the gyro, inverted), and one
     filter is started there with a moderate prior (``replay_sigma_rad`` about every axis, the bias prior's
@@ -773,21 +824,21 @@ def _replay(bank: _Bank, config: EstimatorConfig, options: MEKFConfig, gyro_t, o
     b_sel = bank.b[0].copy()
     # R(t0) = R(t_sel) DeltaR(t0 -> t_sel)^T: integrate forward from t0 with the same holds, then undo
     dq = np.array([1.0, 0.0, 0.0, 0.0])
-    _integrate_attitude(gyro_t, omega, i0, int(mag_t[0]), t_cur, dq, b_sel)
+    _integrate_attitude(gyro_t, omega, i0, int(mag_t[m_start]), t_cur, dq, b_sel)
     dq_inv = dq * np.array([1.0, -1.0, -1.0, -1.0])
     q0 = _quat_mult(q_back, dq_inv)
     q0 /= np.linalg.norm(q0)
     P0 = np.zeros((1, 6, 6))
     P0[0, :3, :3] = np.eye(3) * options.replay_sigma_rad**2
-    P0[0, 3:, 3:] = np.eye(3) * config.gyro_bias_prior_sigma_rad_s**2
+    P0[0, 3:, 3:] = np.eye(3) * config.gyro_bias_prior_sigma_rad_s**2 if Pb0 is None else Pb0
     bank.q, bank.b, bank.P, bank.J = q0[None].copy(), b_sel[None].copy(), P0, np.zeros(1)
-    n = m_end
+    n = m_end - m_start
     scratch = (np.empty((n, 1, 4)), np.empty((n, 1, 3)), np.empty((n, 1, 6, 6)), np.empty((n, 1)),
                np.empty((n, 1)))
-    i_r, t_r = run(gyro_t, omega, mag_t, b_meas, b_ref, 0, m_end, i0, int(mag_t[0]), bank.q, bank.b, bank.P,
-                   bank.J, *noise, *scratch)
+    i_r, t_r = run(gyro_t, omega, mag_t, b_meas, b_ref, m_start, m_end, i0, int(mag_t[m_start]), bank.q, bank.b,
+                   bank.P, bank.J, *noise, *scratch)
     bank.events.append({"t_s": (int(mag_t[m_end - 1]) - int(mag_t[0])) * 1e-9, "hypothesis": int(bank.ids[0]),
-                        "action": "replayed", "epochs": int(m_end)})
+                        "action": "replayed", "epochs": int(n)})
     return int(i_r), int(t_r)
 
 
@@ -886,15 +937,26 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
     i, t_cur = i0, int(mag_t[0])
     t_sel = None
     m = 0
+    # gyro gaps: the compiled chunks stop before the first epoch after a gap, where the filter restarts
+    # (so the per-sample loop never sees a gap and needs no check); seg_* = where the current bank started
+    restart_at = [int(r) for r in _gap_restart_epochs(prob, mag_t)]
+    n_restarts = len(restart_at)
+    seg_m0, seg_i0, seg_Pb = 0, i0, None
+    first_method = bank.method
     while m < M:
+        if restart_at and m == restart_at[0]:
+            restart_at.pop(0)
+            bank = _restart_after_gap(bank, prob, meas, config, options, mag_t, m, rw2)
+            i, t_cur = int(np.searchsorted(gyro_t, mag_t[m], side="right") - 1), int(mag_t[m])
+            seg_m0, seg_i0, seg_Pb = m, i, bank.P[0, 3:, 3:].copy()
         H = len(bank.J)
         if H == 1:
             step = CHUNK_EPOCHS
-        elif (int(mag_t[m]) - int(mag_t[0])) * 1e-9 < BANK_SLOW_AFTER_S:
+        elif (int(mag_t[m]) - int(mag_t[seg_m0])) * 1e-9 < BANK_SLOW_AFTER_S:
             step = int(options.bank_decision_epochs)
         else:
             step = int(options.bank_decision_epochs) * BANK_SLOW_FACTOR
-        m1 = min(M, m + step)
+        m1 = min(M, m + step, restart_at[0] if restart_at else M)
         n = m1 - m
         oq, ob = np.empty((n, H, 4)), np.empty((n, H, 3))
         oP, onis, oJ = np.empty((n, H, 6, 6)), np.empty((n, H)), np.empty((n, H))
@@ -917,7 +979,7 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
                 t_sel = (int(mag_t[m1 - 1]) - int(mag_t[0])) * 1e-9
                 if options.replay_on_selection:
                     i, t_cur = _replay(bank, config, options, gyro_t, omega, mag_t, b_meas, b_ref, m1, run,
-                                       noise, i0, t_cur)
+                                       noise, seg_i0, t_cur, m_start=seg_m0, Pb0=seg_Pb)
         m = m1
         if progress is not None:
             progress(m, M)
@@ -937,10 +999,17 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
     else:
         conv = float(t_rel_s[np.nonzero(bad)[0][-1] + 1])
     settled = t_rel_s >= conv if conv is not None else np.zeros(M, dtype=bool)
+    counts = dict(prob.counts)
+    counts["gyro_gap_restarts"] = n_restarts
+    warn = list(getattr(prob, "warnings", []))
+    if n_restarts:
+        warn.append(f"mekf: restarted {n_restarts} time(s) after a gyro gap: the attitude from a new alignment "
+                    f"(as at start-up), not the held rate integrated across; the gyro bias kept, its sigma grown by "
+                    f"the random walk over the gap")
     diag = {
-        "counts": dict(prob.counts),
-        "warnings": list(getattr(prob, "warnings", [])),
-        "alignment": {"method": bank.method, "n_hypotheses": int(n_alive[0])},
+        "counts": counts,
+        "warnings": warn,
+        "alignment": {"method": first_method, "n_hypotheses": int(n_alive[0])},
         "converge_time_s": conv,
         "selection_final_s": t_sel if t_sel is not None else (0.0 if n_alive[0] == 1 else None),
         "selected_hypothesis": int(best_id[-1]),
