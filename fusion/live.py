@@ -7,8 +7,9 @@ terminal dashboard and an optional Foxglove WebSocket stream.
 Sources
 -------
 - With a log: its messages are replayed in stamp order at ``--speed`` times real time (default 1;
-  ``max`` = as fast as the estimator goes). The log is read once (``logs.reader.read_log``); the
-  estimator sees it one message at a time.
+  ``max`` = as fast as the estimator goes). The log is streamed from disk part by part
+  (``logs.reader.LogStream`` through ``fusion.replay.StreamReplay``: bounded memory whatever its
+  length); the estimator sees it one message at a time.
 - Without one: the simulator's ``orbit`` scenario (``--seed``) runs as a live sensor stream until
   stopped, produced in blocks of ``BLOCK_S`` = 60 s with the rigid-body state, the gyro bias random
   walk and the gyro low-pass filter carried from block to block (``OrbitStream``). Memory stays
@@ -638,7 +639,10 @@ class Block:
 
 
 class LogReplay:
-    """A log's Measurements handed over in blocks of ``block_s`` seconds of stamps."""
+    """A log's Measurements handed over in blocks of ``block_s`` seconds of stamps (in memory;
+    ``fusion live LOG`` uses ``fusion.replay.StreamReplay``, the same blocks read from disk)."""
+
+    is_log = True
 
     def __init__(self, meas, frame: str, block_s: float = BLOCK_S):
         self.meas = meas
@@ -1297,6 +1301,8 @@ class LiveSession:
                "mag_nan": c["mag_nan_skipped"],
                "mag_outside_gyro_span": c["mag_outside_gyro_span"]}
         out.update(self.reader_dropped)
+        if hasattr(self.source, "reader_dropped"):         # a streamed log counts as it reads
+            out.update(self.source.reader_dropped())
         return out
 
     def gated(self) -> dict:
@@ -1354,7 +1360,7 @@ class LiveSession:
                     now = time.perf_counter()
                     self._tick(now)
                     if self._exhausted:
-                        reason = "end of the log" if isinstance(self.source, LogReplay) else "end of the source"
+                        reason = "end of the log" if getattr(self.source, "is_log", False) else "end of the source"
                         break
                     if t_stop is not None and self._horizon_ns >= t_stop:
                         reason = f"--duration {opt.duration_s:g} s"
@@ -1719,7 +1725,7 @@ def _install_signal_handlers(stop: StopRequest) -> dict:
 
 def cmd_live(args) -> int:
     """``fusion live``: see the module docstring."""
-    from fusion.cli import _estimator_config, _read_for_run
+    from fusion.cli import _estimator_config
     stop = StopRequest()
     previous = _install_signal_handlers(stop)
     sinks = []                               # dashboards and the server, closed on every path
@@ -1728,11 +1734,12 @@ def cmd_live(args) -> int:
         if args.record and args.log and os.path.exists(args.record) and os.path.samefile(args.record, args.log):
             raise ConfigError(f"--record {args.record}: expected an output other than the input log, got the input itself")
         if args.log:
-            meas = _read_for_run(args)
-            config, _ = _estimator_config(meas, args)
-            source = LogReplay(meas, config.frame)
-            notes = meas.notes or {}
-            reader_dropped = {k: int(notes.get(k, 0)) for k in ("gyro_duplicates", "mag_duplicates") if notes.get(k)}
+            # streamed from disk in bounded memory (fusion.replay): a day-long log replays like a short one
+            from fusion.replay import StreamReplay, open_stream
+            stream, first, parts, probe = open_stream(args)
+            config, _ = _estimator_config(probe, args)
+            source = StreamReplay(stream, config.frame, first_part=first, parts=parts)
+            reader_dropped = {}
         else:
             source = OrbitStream(seed=args.seed, gyro_profile=args.gyro or "mpu6050", mag_profile=args.mag or "hmc5883l")
             config, _ = _estimator_config(source.position, args)

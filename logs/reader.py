@@ -900,6 +900,22 @@ class LogPart:
     truth_bias_body_rad_s: Optional[np.ndarray] = None
 
 
+RELEASE_EVERY_BYTES = 32 * 2**20
+
+
+def _release_pages(buf, upto: int, done: int) -> int:
+    """Drop the mapped pages already walked (every ``RELEASE_EVERY_BYTES``): they are file cache, but
+    they would count in the process's resident memory and grow with the log."""
+    if upto - done < RELEASE_EVERY_BYTES or not hasattr(mmap, "MADV_DONTNEED"):
+        return done
+    end = upto - upto % mmap.PAGESIZE
+    try:
+        buf.madvise(mmap.MADV_DONTNEED, 0, end)
+    except (OSError, ValueError):
+        return upto
+    return end
+
+
 class LogStream:
     """An input log read part by part in bounded memory (a day at 100 Hz is ~9 million Imu messages;
     ``read_log`` would hold them all): the same decoding, ordering and value checks as ``read_log``,
@@ -975,8 +991,10 @@ class LogStream:
                 return
             buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
             try:
+                done = 0
                 for _ in _walk_file_steps(buf, scan.size_bytes, scan):
                     on_step()
+                    done = _release_pages(buf, scan.intact_bytes, done)
             finally:
                 buf.close()
 
@@ -1003,8 +1021,10 @@ class LogStream:
         with open(self.path, "rb") as fh:
             buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
             try:
+                released = 0
                 for _ in _walk_file_steps(buf, scan.size_bytes, scan):
                     drain()
+                    released = _release_pages(buf, scan.intact_bytes, released)
                     while out:
                         yield out.pop(0)
                 drain(final=True)
