@@ -70,6 +70,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--naive-minutes", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-scaling", action="store_true",
+                    help="skip the latency-by-keyframes table (run_all.py: bench_peers.py's scaling section "
+                         "measures the same, with the plot)")
     args = ap.parse_args(argv)
 
     meas = simulate("orbit", duration_s=args.duration, seed=args.seed)
@@ -109,6 +112,11 @@ def main(argv=None) -> int:
         p99 = f"{lat['p99_ms']:.2f}" if lat else "-"
         print(f"| {name} | {t * per_hour:.2f} | {len(meas.gyro_t_ns) / t:,.0f} | {t / base:.2f} | {p50} | {p99} |")
 
+    print(f"\nNaive baseline latency (keyframe per mag epoch) over its {len(naive_lat)} updates:")
+    for n, a50, a99 in latency_by_size(naive_lat, max(100, len(naive_lat) // 4)):
+        print(f"- after {n} keyframes: p50 {a50:.2f} ms, p99 {a99:.2f} ms")
+    if args.no_scaling:
+        return 0
     # latency against the number of keyframes, from dedicated runs that keep every update's latency
     print("\n## Per-update latency against the number of keyframes\n")
     prob = build_problem(meas, cfg)
@@ -125,9 +133,6 @@ def main(argv=None) -> int:
     for (n, a50, a99), (_, b50, b99) in zip(latency_by_size(loop_i.latency_s, bin_size),
                                              latency_by_size(loop_f.latency_s, bin_size)):
         print(f"| {n} | {a50:.2f} | {a99:.2f} | {b50:.2f} | {b99:.2f} |")
-    print(f"\nNaive baseline latency (keyframe per mag epoch) over its {len(naive_lat)} updates:")
-    for n, a50, a99 in latency_by_size(naive_lat, max(100, len(naive_lat) // 4)):
-        print(f"- after {n} keyframes: p50 {a50:.2f} ms, p99 {a99:.2f} ms")
     return 0
 
 

@@ -27,10 +27,13 @@ from common import (CORE_DISTS, PEER_DISTS, REPO_ROOT, git_revision, load_averag
 
 # script -> (arguments for the full run, for --quick (None: not run in quick mode), output is markdown)
 BENCHMARKS: dict[str, tuple[list[str], list[str] | None, bool]] = {
-    "bench_estimators.py": ([], ["--duration", "180", "--repeat", "1", "--naive-minutes", "0.5"], True),
+    # bench_peers.py's scaling section (with its plot) is the latency-by-keyframes measurement
+    "bench_estimators.py": (["--no-scaling"], ["--duration", "180", "--repeat", "1", "--naive-minutes", "0.5",
+                                               "--no-scaling"], True),
     "bench_mekf.py": ([], ["--duration", "300", "--repeats", "1"], False),
     "bench_peers.py": ([], ["--quick"], True),
     "bench_live_memory.py": ([], None, False),        # six simulated hours: full run only
+    "bench_day_log.py": ([], ["--hours", "0.1,0.3", "--in-memory-max-hours", "0.3", "--work", ""], True),
 }
 FULL_TIMEOUT_S = 3 * 3600.0
 QUICK_TIMEOUT_S = 170.0

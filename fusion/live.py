@@ -477,20 +477,141 @@ class LiveEstimator:
         self.align_window_s = 0.0
         self._next_k = 0
         self._checked_at = (-1, -1)
+        # gyro gaps (graph.gyro_gap_threshold_s, the batch estimators' definition): the stream is split
+        # there; the segment before is finished, the one after starts from a new alignment with the bias
+        # (and its covariance grown by the random walk over the gap) carried over. Never integrated across.
+        self.gap_restarts = 0
+        self.warnings: list = []
+        self._last_gyro_raw_ns: Optional[int] = None
+        self._gyro_period_ns: Optional[float] = None
+        self._pending: Optional[list] = None       # deliveries after a gap, for the next segment
+        self._limbo: list = []                     # magnetometer rows after the last gyro, maybe in a gap
+        self._carry = None                         # (bias, cov, t_ns) of the last update, for a restart
+        self._counts_before: dict = {}             # counters of the finished segments
 
     @property
     def aligned(self) -> bool:
         return self.loop is not None
 
+    @property
+    def counts(self) -> dict:
+        """Counters of every segment so far (a restart after a gyro gap starts a new StreamProblem)."""
+        out = dict(self._counts_before)
+        for k, v in self.prob.counts.items():
+            out[k] = out.get(k, 0) + v if isinstance(v, (int, np.integer)) and not isinstance(v, bool) else v
+        out["gyro_gap_restarts"] = self.gap_restarts
+        return out
+
     def add(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T) -> None:
         """The messages of one delivery (every message stamped up to some time): gyro rows first (the first
         sets t_0), then the magnetometer rows, then the keyframes they complete."""
+        if self._pending is not None:
+            self._pending.append((gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T))
+            return
+        mag_t_ns = np.asarray(mag_t_ns, dtype=np.int64)
+        if self._limbo:
+            # magnetometer rows held while no gyro came: now the gyro says whether they were in a gap
+            mag_t_ns = np.concatenate([x[0] for x in self._limbo] + [mag_t_ns])
+            b_body_T = np.concatenate([x[1] for x in self._limbo] + [np.asarray(b_body_T).reshape(-1, 3)])
+            b_ref_T = np.concatenate([x[2] for x in self._limbo] + [np.asarray(b_ref_T).reshape(-1, 3)])
+            self._limbo = []
+        if len(gyro_t_ns) == 0 and self._last_gyro_raw_ns is not None and self._gyro_period_ns is not None \
+                and len(mag_t_ns):
+            # no gyro in this delivery: rows later than a gap's length after the last gyro sample may lie in
+            # a gap (known when the gyro resumes): held back, never attached across it
+            from fusion.estimators.graph import gyro_gap_threshold_s
+            thr_ns = gyro_gap_threshold_s(self.config, self._gyro_period_ns * 1e-9) * 1e9
+            late = mag_t_ns > self._last_gyro_raw_ns + thr_ns
+            if late.any():
+                self._limbo.append((mag_t_ns[late], np.asarray(b_body_T)[late], np.asarray(b_ref_T)[late]))
+                mag_t_ns, b_body_T, b_ref_T = mag_t_ns[~late], np.asarray(b_body_T)[~late], np.asarray(b_ref_T)[~late]
+        i = self._gap_index(np.asarray(gyro_t_ns, dtype=np.int64))
+        if i is not None:
+            g = np.asarray(gyro_t_ns, dtype=np.int64)
+            m = np.asarray(mag_t_ns, dtype=np.int64)
+            t_before = self._last_gyro_raw_ns if i == 0 else int(g[i - 1])
+            t_after = int(g[i])
+            mb, ma = m <= t_before, m >= t_after
+            self.prob.counts["mag_in_gyro_gap"] = self.prob.counts.get("mag_in_gyro_gap", 0) + int((~mb & ~ma).sum())
+            sl = lambda x, sel: None if x is None else np.asarray(x)[sel]
+            self._add_now(g[:i], sl(omega_body_rad_s, slice(0, i)), sl(accel_body_m_s2, slice(0, i)),
+                          m[mb], sl(b_body_T, mb), sl(b_ref_T, mb))
+            self._pending = [(g[i:], sl(omega_body_rad_s, slice(i, None)), sl(accel_body_m_s2, slice(i, None)),
+                              m[ma], sl(b_body_T, ma), sl(b_ref_T, ma))]
+            self._gap_s = (t_after - t_before) * 1e-9
+            self._gap_at_ns = t_before
+            return
+        self._add_now(gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T)
+
+    def _add_now(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T) -> None:
+        if len(gyro_t_ns):
+            self._last_gyro_raw_ns = int(np.max(gyro_t_ns)) if self._last_gyro_raw_ns is None \
+                else max(self._last_gyro_raw_ns, int(np.max(gyro_t_ns)))
         self.prob.add_gyro(gyro_t_ns, omega_body_rad_s, accel_body_m_s2)
         self.prob.add_mag(mag_t_ns, b_body_T, b_ref_T)
         self.prob.cut_keyframes()
 
+    def _gap_index(self, g: np.ndarray) -> Optional[int]:
+        """Index of the first gyro stamp of the delivery that follows a gap (None without one)."""
+        from fusion.estimators.graph import gyro_gap_threshold_s
+        if not len(g):
+            return None
+        if self._gyro_period_ns is None:
+            t = self.prob.gyro_t_ns.array() if self.prob.gyro_t_ns.end else np.zeros(0, np.int64)
+            both = np.concatenate([t, g]) if len(t) else g
+            if len(both) < 20:
+                return None
+            self._gyro_period_ns = float(np.median(np.diff(both[:1000])))
+        thr_ns = gyro_gap_threshold_s(self.config, self._gyro_period_ns * 1e-9) * 1e9
+        prev = np.concatenate([[self._last_gyro_raw_ns], g[:-1]]) if self._last_gyro_raw_ns is not None else None
+        if prev is None:
+            steps = np.diff(g)
+            idx = np.nonzero(steps > thr_ns)[0]
+            return int(idx[0]) + 1 if len(idx) else None
+        idx = np.nonzero((g - prev) > thr_ns)[0]
+        return int(idx[0]) if len(idx) else None
+
+    def _restart(self) -> None:
+        """A new segment after a gyro gap: new StreamProblem and alignment, the bias carried over."""
+        for k, v in self.prob.counts.items():
+            if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+                self._counts_before[k] = self._counts_before.get(k, 0) + int(v)
+        self.gap_restarts += 1
+        self.warnings.append(f"live: gyro gap of {self._gap_s:.1f} s at stream time "
+                             f"{(self._gap_at_ns - (self.prob.t0_ns or self._gap_at_ns)) * 1e-9:.1f} s of the "
+                             f"segment: the attitude restarts from a new alignment, the bias is kept")
+        self.prob = StreamProblem(self.config)
+        self.loop = None
+        self.alignment = None
+        self._next_k = 0
+        self._checked_at = (-1, -1)
+        self._gyro_period_ns = None
+        self._last_gyro_raw_ns = None              # the gap is behind: the new segment starts after it
+        pending, self._pending = self._pending, None
+        for item in pending:
+            self.add(*item)
+
     def updates(self, stop=None) -> Iterator[Update]:
-        """Every update the data received so far allows (``stop()`` True: return early)."""
+        """Every update the data received so far allows (``stop()`` True: return early); across a gyro gap
+        the segment before is finished and the next one started (``_restart``)."""
+        yield from self._segment_updates(stop)
+        while self._pending is not None:
+            if stop is not None and stop():
+                return
+            yield from self._finish_segment(stop)
+            self._restart()
+            yield from self._segment_updates(stop)
+
+    def _finish_segment(self, stop=None) -> Iterator[Update]:
+        if self.loop is None:
+            if self.prob.gyro_t_ns.end < 2 or self.prob.n_mag_inside() == 0:
+                self.prob.closed = True
+                return
+            yield self._start()
+        self.prob.close_last_keyframe()
+        yield from self._segment_updates(stop)
+
+    def _segment_updates(self, stop=None) -> Iterator[Update]:
         if self.loop is None:
             if not self._alignment_ready():
                 return
@@ -503,13 +624,11 @@ class LiveEstimator:
     def finish(self, stop=None) -> Iterator[Update]:
         """End of stream: align on what arrived if still waiting (as the batch estimators would on a log
         ending here), close the last keyframe, and run the remaining updates."""
-        if self.loop is None:
-            if self.prob.gyro_t_ns.end < 2 or self.prob.n_mag_inside() == 0:
-                self.prob.closed = True
-                return
-            yield self._start()
-        self.prob.close_last_keyframe()
+        if self._limbo:                            # after the last gyro sample by more than a gap: no gyro span
+            self.prob.counts["mag_outside_gyro_span"] += sum(len(x[0]) for x in self._limbo)
+            self._limbo = []
         yield from self.updates(stop)
+        yield from self._finish_segment(stop)
 
     # -- internals -------------------------------------------------------------------------------
     def _alignment_ready(self) -> bool:
@@ -557,6 +676,12 @@ class LiveEstimator:
         cfg = self.config
         prob_snap, meas_snap = self.prob.snapshot(self.position)
         self.alignment = align(prob_snap, meas_snap, cfg)
+        if self._carry is not None:                 # a restart after a gyro gap: the bias is kept
+            import dataclasses
+            b, Pb, t_ns = self._carry
+            dt_s = max((int(prob_snap.gyro_t_ns[0]) - t_ns) * 1e-9, 0.0)
+            self.alignment = dataclasses.replace(
+                self.alignment, bias0_rad_s=b, bias0_cov_rad2_s2=Pb + cfg.gyro_bias_rw_rad_s2_sqrt_hz ** 2 * dt_s * np.eye(3))
         period_s = float(np.median(np.diff(prob_snap.gyro_t_ns))) * 1e-9
         self.prob.start_keyframes(max(1, int(round(cfg.keyframe_dt_s / period_s))))
         self.prob.adopt(prob_snap)
@@ -591,6 +716,7 @@ class LiveEstimator:
         omega = p.omega[p.kf_gyro_idx[j]] - b
         s0, s1 = int(p.mag_slices[j]), int(p.mag_slices[j + 1])
         mag = self._mag_prediction(j, s1 - 1, np.asarray(R), b) if s1 > s0 else (None, None, None)
+        self._carry = (np.asarray(b, float).copy(), np.asarray(Pb, float).copy(), int(p.kf_t_ns[j]))
         upd = Update(k=j, t_ns=int(p.kf_t_ns[j]), data_t_ns=int(p.kf_t_ns[j]) + p.delay_ns,
                      R_ref_body=np.asarray(R), q_ref_body_wxyz=q, gyro_bias_body_rad_s=np.asarray(b),
                      cov_att_ref_rad2=np.asarray(P), cov_bias_rad2_s2=np.asarray(Pb), omega_body_rad_s=omega,
@@ -1155,6 +1281,7 @@ class LiveSession:
         self._wall0 = time.perf_counter()
         self._phase = "aligning"
         self._pf: Optional[_Prefetch] = None
+        self._warned = 0
 
     # -- time ------------------------------------------------------------------------------------
     def _stream_at(self, wall_s: float) -> int:
@@ -1231,6 +1358,9 @@ class LiveSession:
             if upd.k == 0:
                 self.align_ms = upd.latency_s * 1e3
                 self._phase = "estimating"
+                for w in self.estimator.warnings[self._warned:]:       # a restart after a gyro gap
+                    self._note(f"{w}")
+                self._warned = len(self.estimator.warnings)
                 for w in getattr(self.estimator.prob, "warnings", None) or []:   # build_problem's, on the buffer
                     self._note(f"live: warning: {w}")
                 self._catching_up = True        # until a loop iteration finds no backlog
@@ -1296,7 +1426,7 @@ class LiveSession:
         return sum(n for _, n in self._rate) / min(max(now - self._wall0, 1e-3), 2.0)
 
     def dropped(self) -> dict:
-        c = self.estimator.prob.counts
+        c = self.estimator.counts
         out = {"out_of_order": c["gyro_out_of_order"] + c["mag_out_of_order"], "gyro_nan": c["gyro_nan_dropped"],
                "mag_nan": c["mag_nan_skipped"],
                "mag_outside_gyro_span": c["mag_outside_gyro_span"]}
@@ -1307,8 +1437,9 @@ class LiveSession:
 
     def gated(self) -> dict:
         """Magnetometer samples the disturbance gates kept out (received, not dropped)."""
-        c = self.estimator.prob.counts
-        return {"mag_gated": int(c.get("mag_gated", 0)),
+        c = self.estimator.counts
+        return {"gyro_gap_restarts": int(c.get("gyro_gap_restarts", 0)), "mag_in_gyro_gap": int(c.get("mag_in_gyro_gap", 0)),
+                "mag_gated": int(c.get("mag_gated", 0)),
                 "mag_innovation_gated": int(c.get("mag_innovation_gated", 0)),
                 "mag_magnitude_gate_reopened": int(c.get("mag_magnitude_gate_reopened", 0)),
                 "mag_gate_reopened": int(c.get("mag_gate_reopened", 0))}

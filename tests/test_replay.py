@@ -117,3 +117,37 @@ def test_truncated_log_streams_up_to_the_damage(logs_, tmp_path):
     g = np.concatenate([p.gyro_t_ns for p in st.parts()])
     np.testing.assert_array_equal(g, m.gyro_t_ns)           # the same intact part as read_log keeps
     assert st.notes["truncated"] and any("truncated" in w for w in st.notes["warnings"])
+
+
+def test_stream_restarts_after_a_gyro_gap_instead_of_integrating(tmp_path, capsys):
+    """The batch estimators restart after a gyro gap (tests/test_robustness.py); the streamed / live
+    fixed-lag must too: 30 s without gyro in a 4 deg/s tumble is ~120 deg of unmeasured motion."""
+    import dataclasses
+
+    from fusion.simulate.scenarios import simulate
+    from fusion.metrics import attitude_error_ref_rad
+    from logs.writer import write_log
+    meas = simulate("orbit", duration_s=900.0, seed=6)
+    t = (meas.gyro_t_ns - meas.gyro_t_ns[0]) * 1e-9
+    keep = (t < 400.0) | (t >= 430.0)
+    src = tmp_path / "gap.mcap"
+    write_log(src, dataclasses.replace(meas, gyro_t_ns=meas.gyro_t_ns[keep], omega_body_rad_s=meas.omega_body_rad_s[keep]))
+    js = tmp_path / "s.json"
+    assert main(["run", str(src), "--estimator", "fixed-lag", "--stream", "-o", str(tmp_path / "o.mcap"),
+                 "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    s = json.loads(js.read_text())
+    assert s["gated"]["gyro_gap_restarts"] == 1 and s["gated"]["mag_in_gyro_gap"] > 250   # ~300 at 10 Hz
+    est = read_fused(tmp_path / "o.mcap")
+    err, _ = attitude_error_ref_rad(est, meas.truth)
+    ang = np.degrees(np.linalg.norm(err, axis=1))
+    te = (est.t_ns - meas.gyro_t_ns[0]) * 1e-9
+    assert not np.any((te > 400.5) & (te < 429.5))          # no estimate inside the gap: nothing integrated
+    # re-acquired as at start-up (alignment window ~100 s): filtered fixed-lag, bound as the batch test's 0.5
+    late = te > 600.0
+    print(f"\nstreamed gap run: late RMS {np.sqrt(np.mean(ang[late] ** 2)):.3f} deg, max {ang[late].max():.3f}")
+    assert np.sqrt(np.mean(ang[late] ** 2)) < 0.5
+    # the bias was carried: its sigma right after the restart is far below the 0.5 deg/s turn-on prior
+    sb = np.sqrt(np.einsum("nii->ni", est.cov_bias_rad2_s2)) * 180 / np.pi * 3600
+    i_after = int(np.searchsorted(te, 430.0))
+    assert np.all(sb[i_after] < 0.1 * 0.5 * 3600), sb[i_after]

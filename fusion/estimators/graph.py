@@ -466,6 +466,10 @@ class Alignment:
     window_s: float
     sweep_ref_deg: float
     weak_axis_ref: np.ndarray | None
+    # a restart after a gyro gap in a stream (fusion.live) keeps what was known of the bias: B(0)'s prior
+    # mean and covariance (None: zero and the turn-on spread, config.gyro_bias_prior_sigma_rad_s)
+    bias0_rad_s: np.ndarray | None = None
+    bias0_cov_rad2_s2: np.ndarray | None = None
 
 
 def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, start_kf: int = 0) -> Alignment:
@@ -527,8 +531,12 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
 def prior_graph(prob: Problem, builder: GraphBuilder, al: Alignment) -> gtsam.NonlinearFactorGraph:
     g = gtsam.NonlinearFactorGraph()
     g.add(priors.attitude_prior_factor(R(0), al.R_ref_body0, al.cov_ref_rad2))
-    g.add(bias_random_walk.bias_prior_factor(B(0), builder.config.gyro_bias_prior_sigma_rad_s))
-    builder.add_mag_factors(g, 0, np.zeros(3))
+    if al.bias0_rad_s is not None:
+        g.add(gtsam.PriorFactorVector(B(0), np.asarray(al.bias0_rad_s, float),
+                                      gtsam.noiseModel.Gaussian.Covariance(np.asarray(al.bias0_cov_rad2_s2, float))))
+    else:
+        g.add(bias_random_walk.bias_prior_factor(B(0), builder.config.gyro_bias_prior_sigma_rad_s))
+    builder.add_mag_factors(g, 0, np.zeros(3) if al.bias0_rad_s is None else np.asarray(al.bias0_rad_s, float))
     if builder.config.hard_iron:
         g.add(gtsam.PriorFactorVector(H(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
             3, builder.config.hard_iron_prior_sigma_T * 1e9)))     # nT inside the graph
@@ -539,7 +547,7 @@ def initial_values(al: Alignment, config: EstimatorConfig) -> gtsam.Values:
     """R(0) from the alignment, B(0) = 0 and, with a hard-iron state, H(0) = 0."""
     v = gtsam.Values()
     v.insert(R(0), gtsam.Rot3(al.R_ref_body0))
-    v.insert(B(0), np.zeros(3))
+    v.insert(B(0), np.zeros(3) if al.bias0_rad_s is None else np.asarray(al.bias0_rad_s, float))
     if config.hard_iron:
         v.insert(H(0), np.zeros(3))
     return v
