@@ -24,7 +24,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from common import REPO_ROOT, machine, md_table, versions_line  # noqa: E402
+from common import REPO_ROOT, machine, md_table  # noqa: E402
 
 WRAPPER = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
            "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
             shutil.rmtree(work, ignore_errors=True)
     base = rows[0]["rss_s"]
     print("# A day-long log in fixed-lag mode: peak memory\n")
-    print(f"Machine: {machine()}; {versions_line()}\n")
+    print(f"Machine: {machine()}\n")
     print(md_table(["log h", "file MB", "gyro+mag msgs", "updates", "streamed peak RSS MiB", "x shortest",
                     "streamed wall s", "x real time", "in-memory peak RSS MiB", "in-memory wall s",
                     "update p50 / p99 ms"],
