@@ -945,7 +945,8 @@ class LogStream:
         self.path = name
         head = McapScan(path=name, size_bytes=os.path.getsize(name),
                         keep=lambda topic, schema: schema == S.NAV_SAT_FIX, times_for_unkept=False)
-        self._walk(head, lambda: None)
+        for _ in self._steps(head):
+            pass
         notes: dict = {"truncated": head.truncated, "summary_missing": not head.footer, "warnings": [],
                        "streamed": True, "gyro_saturated": None, "gyro_saturation_level_rad_s": None}
         if head.truncated:
@@ -985,7 +986,8 @@ class LogStream:
         self._parts_read = 0
 
     @staticmethod
-    def _walk(scan: McapScan, on_step) -> None:
+    def _steps(scan: McapScan):
+        """``_walk_file_steps`` over the mapped file, the walked pages released as it goes."""
         with open(scan.path, "rb") as fh:
             if scan.size_bytes == 0:
                 return
@@ -993,8 +995,8 @@ class LogStream:
             try:
                 done = 0
                 for _ in _walk_file_steps(buf, scan.size_bytes, scan):
-                    on_step()
                     done = _release_pages(buf, scan.intact_bytes, done)
+                    yield
             finally:
                 buf.close()
 
@@ -1017,21 +1019,13 @@ class LogStream:
             if part is not None:
                 out.append(part)
 
-        # a generator cannot yield from inside the walk's callback: walk step by step instead
-        with open(self.path, "rb") as fh:
-            buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-            try:
-                released = 0
-                for _ in _walk_file_steps(buf, scan.size_bytes, scan):
-                    drain()
-                    released = _release_pages(buf, scan.intact_bytes, released)
-                    while out:
-                        yield out.pop(0)
-                drain(final=True)
-                while out:
-                    yield out.pop(0)
-            finally:
-                buf.close()
+        for _ in self._steps(scan):
+            drain()
+            while out:
+                yield out.pop(0)
+        drain(final=True)
+        while out:
+            yield out.pop(0)
         if self._first_gyro_ns is None:
             raise LogError(f"{self.path}: topic {self.gyro_topic!r} (gyro): expected messages with a valid "
                            f"header.stamp, got none")
