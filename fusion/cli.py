@@ -257,6 +257,8 @@ def print_run_summary(s: dict) -> None:
     rows.append(("wall time", f"{s['diagnostics'].get('wall_time_s', float('nan')):.2f} s"))
     for w in s["diagnostics"].get("warnings") or []:
         rows.append(("warning", str(w)))
+    if s["observability"].get("bias_drift_warning"):
+        rows.append(("warning", s["observability"]["bias_drift_warning"]))
     print(_table("fusion run summary", rows))
 
 

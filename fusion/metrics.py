@@ -187,7 +187,49 @@ def observability(est: Estimate, meas: Measurements, config) -> dict:
         "bias_sigma_floor_deg_h": float(floor * DEG_H_PER_RAD_S),
         "bias_sigma_below_floor": bool(np.any(bias_sig < 0.999 * floor)),
         "note": note,
+        **bias_consistency(est, config),
     }
+
+
+BIAS_WINDOW_S = 60.0          # bias changes are judged over non-overlapping windows of this length
+BIAS_DRIFT_SIGMA_WARN = 4.0   # conservative z (the two sigmas added as if independent): 0.5-1.1 on consistent runs
+
+
+def bias_consistency(est: Estimate, config, window_s: float = BIAS_WINDOW_S) -> dict:
+    """Does the estimated gyro bias move as the model lets it? Over each window of ``window_s`` (after the
+    first quarter, the settling), the change of the estimate is compared with what the random walk
+    (``gyro_bias_rw_rad_s2_sqrt_hz``) and the two estimates' own sigmas allow:
+    z = delta_b / sqrt(q^2 dt + sigma_1^2 + sigma_2^2), per body axis. A consistent estimate keeps
+    |z| within a few; far beyond (``BIAS_DRIFT_SIGMA_WARN``) an error the model lacks (a gyro scale factor
+    or misalignment met in fast rotations, a temperature step) is being absorbed as bias, and the bias
+    sigma is optimistic. Keys: ``bias_drift_max_sigma`` (None when too short), ``bias_drift_axis``,
+    ``bias_drift_t_s``, ``bias_drift_warning`` (None or the sentence)."""
+    t_s = (est.t_ns - est.t_ns[0]) * 1e-9
+    out = {"bias_drift_max_sigma": None, "bias_drift_axis": None, "bias_drift_t_s": None, "bias_drift_warning": None}
+    start = SETTLE_FRACTION * t_s[-1] if len(t_s) else 0.0
+    marks = np.arange(start, t_s[-1] + 1e-9, window_s) if len(t_s) and t_s[-1] - start >= window_s else np.zeros(0)
+    if len(marks) < 2:
+        return out
+    idx = np.searchsorted(t_s, marks)
+    idx = idx[idx < len(t_s)]
+    if len(idx) < 2:
+        return out
+    b = est.gyro_bias_body_rad_s[idx]
+    var = np.einsum("nii->ni", est.cov_bias_rad2_s2[idx])
+    dt = np.diff(t_s[idx])
+    db = np.diff(b, axis=0)
+    sd = np.sqrt(config.gyro_bias_rw_rad_s2_sqrt_hz ** 2 * dt[:, None] + var[:-1] + var[1:])
+    z = np.abs(db) / sd
+    i, ax = np.unravel_index(int(np.argmax(z)), z.shape)
+    zmax = float(z[i, ax])
+    out.update(bias_drift_max_sigma=zmax, bias_drift_axis="xyz"[ax], bias_drift_t_s=float(t_s[idx[i]]))
+    if zmax > BIAS_DRIFT_SIGMA_WARN:
+        out["bias_drift_warning"] = (
+            f"the gyro bias estimate moved {zmax:.0f} sigma more than its random walk allows (body {'xyz'[ax]}, "
+            f"{db[i, ax] * DEG_H_PER_RAD_S:+.0f} deg/h over {dt[i]:.0f} s at {t_s[idx[i]]:.0f} s): an error the model "
+            f"lacks (gyro scale factor or misalignment in fast rotation, a temperature step) is absorbed as bias; "
+            f"treat the bias sigma as optimistic")
+    return out
 
 
 def summary(est: Estimate, meas: Measurements, config) -> dict:
