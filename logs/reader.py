@@ -772,6 +772,30 @@ def _read_gnss(scan: McapScan, topic: str, notes: dict) -> Optional[GnssTrack]:
     return GnssTrack(t_ns=d["stamp_ns"][keep][fix], lat_deg=lat[fix], lon_deg=lon[fix], alt_m=alt[fix])
 
 
+def _gyro_rows(imu: dict, keep: np.ndarray):
+    """Decoded Imu messages ``keep`` -> (stamps, omega with invalid rows NaN, rows invalid, rows NaN,
+    accelerometer or None). The accelerometer is absent when every row's covariance is -1 (the
+    contract's "not measured") or all present rows are zero (a driver's placeholder); rows flagged -1
+    among measured ones are NaN."""
+    t = imu["stamp_ns"][keep]
+    omega, n_invalid, _ = invalidate_rows(imu["angular_velocity"][keep])
+    acc, _, _ = invalidate_rows(imu["linear_acceleration"][keep])
+    present = imu["linear_acceleration_covariance"][keep, 0] != -1.0
+    accel = None
+    if present.any() and np.any(acc[present] != 0.0):
+        acc[~present] = np.nan
+        accel = acc
+    return t, omega, n_invalid, int(np.any(np.isnan(omega), axis=1).sum()), accel
+
+
+def _mag_rows(mag: dict, keep: np.ndarray):
+    """Decoded MagneticField messages ``keep`` -> (stamps, field with invalid and all-zero rows NaN,
+    rows invalid, rows zero, rows NaN)."""
+    t = mag["stamp_ns"][keep]
+    b, n_invalid, n_zero = invalidate_rows(mag["magnetic_field"][keep], zero_rows=True)
+    return t, b, n_invalid, n_zero, int(np.any(np.isnan(b), axis=1).sum())
+
+
 def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] = None,
              gnss_topic: Optional[str] = None, site: Optional[Site] = None) -> Measurements:
     """Read an input log (the log contract in ``logs/__init__``) into ``Measurements``.
@@ -798,31 +822,20 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
     imu = decode_topic(scan, gyro_topic, S.IMU, "gyro")
     keep = _ordered(imu, "gyro", notes, scan.path, gyro_topic)
     _nonempty(scan.path, gyro_topic, "gyro", keep)
-    gyro_t_ns = imu["stamp_ns"][keep]
+    gyro_t_ns, omega, notes["gyro_invalid"], notes["gyro_nan"], accel = _gyro_rows(imu, keep)
     timing_notes(gyro_t_ns, "gyro", notes)
-    omega, notes["gyro_invalid"], _ = invalidate_rows(imu["angular_velocity"][keep])
-    notes["gyro_nan"] = int(np.any(np.isnan(omega), axis=1).sum())
     n_sat, level = saturation(omega)
     notes["gyro_saturated"], notes["gyro_saturation_level_rad_s"] = n_sat, level
     if n_sat:
         notes["warnings"].append(
             f"{scan.path}: topic {gyro_topic!r}: {n_sat} gyro samples sit at the clip level |omega| = {level:.6g} rad/s "
             f"({math.degrees(level):.4g} deg/s) on some axis: the sensor saturated there")
-    acc_cov0 = imu["linear_acceleration_covariance"][keep, 0]
-    acc, _, _ = invalidate_rows(imu["linear_acceleration"][keep])
-    present = acc_cov0 != -1.0
-    accel = None
-    if present.any() and np.any(acc[present] != 0.0):   # all-zero = a driver's placeholder
-        acc[~present] = np.nan
-        accel = acc
 
     mag = decode_topic(scan, mag_topic_, S.MAGNETIC_FIELD, "mag")
     keep = _ordered(mag, "mag", notes, scan.path, mag_topic_)
     _nonempty(scan.path, mag_topic_, "mag", keep)
-    mag_t_ns = mag["stamp_ns"][keep]
+    mag_t_ns, b_body_T, notes["mag_invalid"], notes["mag_zero"], notes["mag_nan"] = _mag_rows(mag, keep)
     timing_notes(mag_t_ns, "mag", notes)
-    b_body_T, notes["mag_invalid"], notes["mag_zero"] = invalidate_rows(mag["magnetic_field"][keep], zero_rows=True)
-    notes["mag_nan"] = int(np.any(np.isnan(b_body_T), axis=1).sum())
     if notes["mag_nan"] == len(mag_t_ns):
         notes["warnings"].append(f"{scan.path}: topic {mag_topic_!r}: every magnetometer sample is NaN")
 
@@ -1063,25 +1076,17 @@ class LogStream:
         imu, kg = self._role(scan, self.gyro_topic, S.IMU, "gyro")
         mag, km = self._role(scan, self.mag_topic, S.MAGNETIC_FIELD, "mag")
         if imu is not None:
-            gyro_t = imu["stamp_ns"][kg]
-            omega, n_bad, _ = invalidate_rows(imu["angular_velocity"][kg])
+            gyro_t, omega, n_bad, n_nan, accel = _gyro_rows(imu, kg)
             self._add("gyro_invalid", n_bad)
-            self._add("gyro_nan", int(np.any(np.isnan(omega), axis=1).sum()))
-            acc, _, _ = invalidate_rows(imu["linear_acceleration"][kg])
-            present = imu["linear_acceleration_covariance"][kg, 0] != -1.0
-            accel = None
-            if present.any() and np.any(acc[present] != 0.0):
-                acc[~present] = np.nan
-                accel = acc
+            self._add("gyro_nan", n_nan)
             self._gaps(gyro_t)
         else:
             gyro_t, omega, accel = np.zeros(0, np.int64), np.zeros((0, 3)), None
         if mag is not None:
-            mag_t = mag["stamp_ns"][km]
-            b, n_bad, n_zero = invalidate_rows(mag["magnetic_field"][km], zero_rows=True)
+            mag_t, b, n_bad, n_zero, n_nan = _mag_rows(mag, km)
             self._add("mag_invalid", n_bad)
             self._add("mag_zero", n_zero)
-            self._add("mag_nan", int(np.any(np.isnan(b), axis=1).sum()))
+            self._add("mag_nan", n_nan)
         else:
             mag_t, b = np.zeros(0, np.int64), np.zeros((0, 3))
         if not self._units_checked and len(gyro_t) and len(mag_t):
