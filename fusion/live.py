@@ -764,6 +764,12 @@ class Block:
     truth_bias_body_rad_s: Optional[np.ndarray] = None
 
 
+def truth_slice(t_ns: np.ndarray, a_ns: int, b_ns: int) -> slice:
+    """Truth samples for the block [a, b): those inside and one either side (interpolation at the edges)."""
+    lo, hi = np.searchsorted(t_ns, [a_ns, b_ns], side="left")
+    return slice(max(int(lo) - 1, 0), int(hi) + 1)
+
+
 class LogReplay:
     """A log's Measurements handed over in blocks of ``block_s`` seconds of stamps (in memory;
     ``fusion live LOG`` uses ``fusion.replay.StreamReplay``, the same blocks read from disk)."""
@@ -792,12 +798,10 @@ class LogReplay:
             blk = Block(a, b, m.gyro_t_ns[g], m.omega_body_rad_s[g], m.mag_t_ns[s], m.b_body_T[s],
                         accel_body_m_s2=None if m.accel_body_m_s2 is None else m.accel_body_m_s2[g])
             if tr is not None:
-                lo, hi = np.searchsorted(tr.attitude_t_ns, [a, b], side="left")
-                sl = slice(max(lo - 1, 0), hi + 1)       # one sample either side: interpolation at the edges
+                sl = truth_slice(tr.attitude_t_ns, a, b)
                 blk.truth_t_ns, blk.truth_q_ref_body_wxyz = tr.attitude_t_ns[sl], tr.q_ref_body_wxyz[sl]
                 if tr.bias_t_ns is not None:
-                    lo, hi = np.searchsorted(tr.bias_t_ns, [a, b], side="left")
-                    sl = slice(max(lo - 1, 0), hi + 1)
+                    sl = truth_slice(tr.bias_t_ns, a, b)
                     blk.truth_bias_t_ns, blk.truth_bias_body_rad_s = tr.bias_t_ns[sl], tr.gyro_bias_body_rad_s[sl]
             yield blk
             a = b

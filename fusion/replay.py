@@ -14,7 +14,6 @@ estimates as the in-memory one (tests/test_replay.py).
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 from typing import Iterator, Optional
@@ -52,7 +51,7 @@ class StreamReplay:
         yield from self._parts
 
     def blocks(self) -> Iterator:
-        from fusion.live import Block
+        from fusion.live import Block, truth_slice
         keys = ("g_t", "g_w", "g_a", "m_t", "m_b", "t_t", "t_q", "b_t", "b_b")
         pend = {k: None for k in keys}
         accel_seen = False
@@ -108,15 +107,13 @@ class StreamReplay:
                         accel_body_m_s2=pend["g_a"][:ig] if accel_seen else None)
             cut("g_t", ig), cut("g_w", ig), cut("g_a", ig), cut("m_t", im), cut("m_b", im)
             if truth and pend["t_t"] is not None:
-                lo, hi = np.searchsorted(pend["t_t"], [a, b], side="left")
-                sl = slice(max(lo - 1, 0), hi + 1)
+                sl = truth_slice(pend["t_t"], a, b)
                 blk.truth_t_ns, blk.truth_q_ref_body_wxyz = pend["t_t"][sl], pend["t_q"][sl]
                 if pend["b_t"] is not None:
-                    lo2, hi2 = np.searchsorted(pend["b_t"], [a, b], side="left")
-                    sl2 = slice(max(lo2 - 1, 0), hi2 + 1)
+                    sl2 = truth_slice(pend["b_t"], a, b)
                     blk.truth_bias_t_ns, blk.truth_bias_body_rad_s = pend["b_t"][sl2], pend["b_b"][sl2]
-                    cut("b_t", max(hi2 - 1, 0)), cut("b_b", max(hi2 - 1, 0))
-                cut("t_t", max(hi - 1, 0)), cut("t_q", max(hi - 1, 0))
+                    cut("b_t", max(sl2.stop - 2, 0)), cut("b_b", max(sl2.stop - 2, 0))   # keep the last before b
+                cut("t_t", max(sl.stop - 2, 0)), cut("t_q", max(sl.stop - 2, 0))
             yield blk
             a = b
 
@@ -211,12 +208,9 @@ def run_streamed(args) -> int:
         d = summary_dict(summary)
         d["wall_time_s"] = time.perf_counter() - t0
         d["reader_notes"] = {k: v for k, v in stream.notes.items() if k not in ("scenario",)}
-        text = json.dumps(d, indent=2, default=_jsonable)
-        if args.json == "-":
-            print(text)
-        else:
-            from fusion.atomic import atomic_write_text
-            atomic_write_text(args.json, text + "\n")
+        from fusion.cli import _emit_json
+        from fusion.metrics import _jsonable
+        _emit_json(_jsonable(d), args.json)
     print(f"output: {summary.record or '(nothing written: no estimate)'}")
     return 0
 
@@ -267,10 +261,3 @@ def summary_dict(summary) -> dict:
                       "cov_bias_rad2_s2": fin.cov_bias_rad2_s2}
     return d
 
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    return str(x)
