@@ -573,9 +573,7 @@ class LiveEstimator:
 
     def _restart(self) -> None:
         """A new segment after a gyro gap: new StreamProblem and alignment, the bias carried over."""
-        for k, v in self.prob.counts.items():
-            if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
-                self._counts_before[k] = self._counts_before.get(k, 0) + int(v)
+        self._counts_before = self.counts            # the totals so far; the new segment counts from zero
         self.gap_restarts += 1
         self.warnings.append(f"live: gyro gap of {self._gap_s:.1f} s at stream time "
                              f"{(self._gap_at_ns - (self.prob.t0_ns or self._gap_at_ns)) * 1e-9:.1f} s of the "
