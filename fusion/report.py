@@ -21,6 +21,17 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, axes, title: str, path: Path, ncol: int = 3, markerscale: float = 1.0) -> Path:
+    """The layout every figure here shares: legend on top, time axis below, title; saved and closed."""
+    axes[0].legend(fontsize=7, ncol=ncol, loc="upper right", markerscale=markerscale)
+    axes[-1].set_xlabel("time since start [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _t_s(est: Estimate, t0_ns: int) -> np.ndarray:
     return (est.t_ns - t0_ns) * 1e-9
 
@@ -53,13 +64,7 @@ def plot_attitude_errors(meas: Measurements, estimates: dict[str, Estimate], pat
         ax.grid(alpha=0.3)
         if ymax[i] > 0:
             ax.set_ylim(-1.5 * ymax[i], 1.5 * ymax[i])
-    axes[0].legend(fontsize=7, ncol=3, loc="upper right")
-    axes[-1].set_xlabel("time since start [s]")
-    fig.suptitle("Attitude error against truth with ±3σ bounds (reference axes)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, axes, "Attitude error against truth with ±3σ bounds (reference axes)", path)
 
 
 def plot_bias(meas: Measurements, estimates: dict[str, Estimate], path: Path) -> Path:
@@ -92,13 +97,7 @@ def plot_bias(meas: Measurements, estimates: dict[str, Estimate], path: Path) ->
             lo, hi = np.nanpercentile(vals, [5, 95])
             pad = max(hi - lo, 5.0)
             ax.set_ylim(lo - pad, hi + pad)
-    axes[0].legend(fontsize=7, ncol=3, loc="upper right")
-    axes[-1].set_xlabel("time since start [s]")
-    fig.suptitle("Gyro bias estimates with ±3σ bounds (body axes)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, axes, "Gyro bias estimates with ±3σ bounds (body axes)", path)
 
 
 def plot_reference_diff(meas: Measurements, estimates: dict[str, Estimate], path: Path) -> Path | None:
@@ -121,13 +120,7 @@ def plot_reference_diff(meas: Measurements, estimates: dict[str, Estimate], path
     axes[1].set_ylabel("heading, ours - theirs [deg]")
     for ax in axes:
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=3, loc="upper right")
-    axes[-1].set_xlabel("time since start [s]")
-    fig.suptitle(f"Our estimates against {ref.name} (a reference estimate, not truth)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, axes, f"Our estimates against {ref.name} (a reference estimate, not truth)", path)
 
 
 def mag_residuals_nT(meas: Measurements, est: Estimate, b_ref_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,13 +149,7 @@ def plot_mag_residuals(meas: Measurements, estimates: dict[str, Estimate], b_ref
         ax.axhline(-3 * mag_sigma_T * 1e9, color="k", ls="--", lw=0.7)
         ax.set_ylabel(f"residual {'xyz'[i]} [nT]")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=4, loc="upper right", markerscale=6)
-    axes[-1].set_xlabel("time since start [s]")
-    fig.suptitle("Magnetometer residuals: measured minus predicted body field")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, axes, "Magnetometer residuals: measured minus predicted body field", path, ncol=4, markerscale=6)
 
 
 def write_compare_plots(meas: Measurements, estimates: dict[str, Estimate], out_dir: Path, frame: str,
