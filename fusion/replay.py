@@ -35,7 +35,6 @@ class StreamReplay:
         self.position = stream.position()
         self.block_ns = int(block_s * 1e9)
         self.description = f"{stream.path} (streamed)"
-        self.frame = frame
         self._parts = parts if parts is not None else stream.parts()
         self._first = first_part
         self.has_truth = stream.truth_frame == frame          # known once the first part is decoded

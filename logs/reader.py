@@ -996,7 +996,6 @@ class LogStream:
         self._gyro_period_ns: Optional[float] = None
         self._gyro_prev_ns: Optional[int] = None
         self._first_gyro_ns: Optional[int] = None
-        self._parts_read = 0
 
     @staticmethod
     def _steps(scan: McapScan):
@@ -1072,7 +1071,6 @@ class LogStream:
         return d, k[ok]
 
     def _decode(self, scan: McapScan) -> Optional[LogPart]:
-        self._parts_read += 1
         imu, kg = self._role(scan, self.gyro_topic, S.IMU, "gyro")
         mag, km = self._role(scan, self.mag_topic, S.MAGNETIC_FIELD, "mag")
         if imu is not None:
