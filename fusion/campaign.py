@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.errors import ConfigError, FusionError
+from fusion.estimators.setup import RunOptions
 
 NEES_EPOCHS_FRACTIONS = (0.3, 0.5, 0.7, 0.9)   # epochs scored per run: > 1000 s apart on an orbit
 
@@ -122,20 +123,17 @@ def crlb_at_truth(meas, config) -> dict:
     return {"graph": _bound_summary(g["kf_t_ns"], g["cov_att_ref_rad2"], g["cov_bias_rad2_s2"]), "per_sample": ps}
 
 
-def run_one(spec: RunSpec) -> dict:
+def run_one(spec: RunSpec, options: RunOptions = RunOptions()) -> dict:
     """Simulate, estimate with every requested estimator, score; never raises (errors are rows)."""
     t0 = time.perf_counter()
     row = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k != "estimators"}}
     try:
-        from fusion.estimators import config_from_profiles, get_estimator
-        from fusion.field import default_frame
+        from fusion.estimators import get_estimator
+        from fusion.estimators.setup import resolve
         from fusion.metrics import accuracy, attitude_error_ref_rad, nees
-        from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
         from fusion.simulate.scenarios import simulate
         meas = simulate(spec.scenario, duration_s=spec.duration_s, seed=spec.seed)
-        rate = 1e9 / float(np.median(np.diff(meas.gyro_t_ns)))
-        cfg = config_from_profiles(get_gyro_profile(meas.sensor_profile["gyro"]),
-                                   get_mag_profile(meas.sensor_profile["mag"]), rate, frame=default_frame(meas))
+        cfg = resolve(meas, options).config        # the configuration `fusion run` gives the simulated log
         row["crlb"] = crlb_at_truth(meas, cfg)
         row["results"] = {}
         for name in spec.estimators:
@@ -163,14 +161,14 @@ def run_one(spec: RunSpec) -> dict:
     return row
 
 
-def run_log(path: str, estimator: str, out_dir: str) -> dict:
-    """``fusion run`` on one log of a fleet; never raises."""
+def run_log(path: str, estimator: str, out_dir: str, options: RunOptions = RunOptions()) -> dict:
+    """``fusion run`` on one log of a fleet (``options``: its RunOptions); never raises."""
     t0 = time.perf_counter()
     row = {"run_id": Path(path).stem, "log": str(path), "estimator": estimator}
     try:
         from fusion import api          # the same calls as `fusion run` (its defaults, its setup)
         meas = api.read_log(path)
-        run = api.estimate(meas, estimator, check=False)
+        run = api.estimate(meas, estimator, options, check=False)
         out = Path(out_dir) / "fused" / (Path(path).stem + ".fused.mcap")
         out.parent.mkdir(parents=True, exist_ok=True)
         api.write_fused(out, run, copy_from=path)
@@ -244,22 +242,24 @@ def execute(tasks: list[tuple[str, object, tuple]], out_dir: Path, *, scheduler=
 
 
 def campaign(scenario: str, runs: int, out_dir, *, duration_s=None, estimators=("isam2", "mekf"),
-             first_seed: int = 1, scheduler=None, workers=2, progress=None) -> list[dict]:
+             first_seed: int = 1, scheduler=None, workers=2, progress=None,
+             options: RunOptions = RunOptions()) -> list[dict]:
     if runs < 1:
         raise ConfigError(f"--runs: expected >= 1, got {runs}")
     specs = [RunSpec(scenario, first_seed + i, duration_s, tuple(estimators)) for i in range(runs)]
-    return execute([(s.run_id, run_one, (s,)) for s in specs], Path(out_dir), scheduler=scheduler,
+    return execute([(s.run_id, run_one, (s, options)) for s in specs], Path(out_dir), scheduler=scheduler,
                    workers=workers, progress=progress)
 
 
-def fleet(pattern: str, out_dir, *, estimator="isam2", scheduler=None, workers=2, progress=None) -> list[dict]:
+def fleet(pattern: str, out_dir, *, estimator="isam2", scheduler=None, workers=2, progress=None,
+          options: RunOptions = RunOptions()) -> list[dict]:
     p = Path(pattern)
     paths = sorted(str(x) for x in p.glob("*.mcap")) if p.is_dir() else sorted(glob.glob(pattern))
     paths = [x for x in paths if not x.endswith(".fused.mcap")]
     if not paths:
         raise ConfigError(f"{pattern}: expected a folder or glob with .mcap logs, got none")
     (Path(out_dir) / "fused").mkdir(parents=True, exist_ok=True)
-    return execute([(Path(x).stem, run_log, (x, estimator, str(out_dir))) for x in paths], Path(out_dir),
+    return execute([(Path(x).stem, run_log, (x, estimator, str(out_dir), options)) for x in paths], Path(out_dir),
                    scheduler=scheduler, workers=workers, progress=progress)
 
 

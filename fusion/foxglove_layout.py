@@ -14,8 +14,6 @@ absent and their series stay empty (tests/test_report_html.py, tests/test_live.p
 """
 from __future__ import annotations
 
-import json
-
 
 def _plot(title: str, paths: list[tuple[str, str]]) -> dict:
     return {"title": title, "paths": [{"value": v, "enabled": True, "timestampMethod": "receiveTime", "label": label}
@@ -65,17 +63,3 @@ def named_frames(lay: dict) -> list[str]:
     """The frames the 3D panel shows (``frame:<name>`` keys)."""
     return [k.split(":", 1)[1] for cfg in lay["configById"].values() for k in cfg.get("transforms", {})
             if k.startswith("frame:")]
-
-
-def add_parser(subparsers) -> None:
-    s = subparsers.add_parser("layout", help="write a Foxglove layout (3D panel + bias, sigma, residual, error plots) for fused MCAPs and the live stream")
-    s.add_argument("-o", "--output", default="satfusion-layout.json")
-    s.add_argument("--frame", default="eci", choices=["eci", "ned", "enu"], help="the reference frame the 3D panel follows")
-    s.set_defaults(func=cmd_layout)
-
-
-def cmd_layout(args) -> int:
-    from fusion.atomic import atomic_write_text
-    atomic_write_text(args.output, json.dumps(layout(args.frame), indent=2) + "\n")
-    print(f"layout: {args.output}")
-    return 0

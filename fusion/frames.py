@@ -148,3 +148,15 @@ def cone_angle_deg(v: np.ndarray) -> float:
         return 360.0
     m /= np.linalg.norm(m)
     return float(min(2.0 * np.degrees(np.max(np.arccos(np.clip(u @ m, -1.0, 1.0)))), 360.0))
+
+
+def parse_site(text: str):
+    """A ``LAT,LON,ALT_M`` text (degrees, degrees, metres) as a ``fusion.types.Site``."""
+    from fusion.errors import ConfigError
+    from fusion.types import Site
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"--site: expected LAT,LON,ALT_M (degrees, degrees, metres), got {text!r}") from None
+    return Site(lat, lon, alt)

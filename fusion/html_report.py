@@ -263,37 +263,3 @@ def write_report(fused_path: str, out_path: str, config, *, scan=None, meas=None
     from fusion.atomic import atomic_write_text
     atomic_write_text(out_path, build_report(fused_path, config, scan=scan, meas=meas))
     return out_path
-
-
-def add_parser(subparsers) -> None:
-    s = subparsers.add_parser("report", help="one self-contained HTML page of a fused MCAP (summary, plots, provenance)")
-    s.add_argument("log", metavar="FUSED.mcap")
-    s.add_argument("-o", "--output", default=None, help="default: <stem>.html beside the input")
-    s.add_argument("--site", default=None, help="LAT,LON,ALT_M when the input carries none")
-    s.add_argument("--gyro", default=None)
-    s.add_argument("--mag", default=None)
-    s.add_argument("--frame", default=None, choices=["eci", "ned", "enu"])
-    s.set_defaults(func=cmd_report)
-
-
-def report_config(meas, args):
-    from fusion.cli import _estimator_config
-    config, _ = _estimator_config(meas, args)
-    return config
-
-
-def cmd_report(args) -> int:
-    from pathlib import Path
-
-    from fusion.errors import ConfigError
-    src = Path(args.log)
-    out = Path(args.output) if args.output else src.with_suffix(".html")
-    if out.resolve() == src.resolve():
-        raise ConfigError(f"-o {out}: expected an output other than the input, got the input itself")
-    if not out.parent.exists():
-        raise ConfigError(f"-o {out}: expected an existing output folder, got none at {out.parent}")
-    from logs.reader import read_log, scan_mcap
-    scan = scan_mcap(str(src))                     # walked once: the estimate, the input copy, the metadata
-    meas = read_log(str(src), scan=scan)
-    print(f"report: {write_report(str(src), str(out), report_config(meas, args), scan=scan, meas=meas)}")
-    return 0

@@ -124,11 +124,9 @@ Topics (log time = the stream's stamp, ns since the epoch), one message each per
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -1796,148 +1794,28 @@ class FoxglovePublisher:
         self.server.stop()
 
 
-# ----------------------------------------------------------------------------- the command
+# ----------------------------------------------------------------------------- opening a source
 
-def _parse_speed(text: str) -> Optional[float]:
-    if str(text).lower() == "max":
-        return None
-    try:
-        v = float(text)
-    except ValueError:
-        raise ConfigError(f"--speed: expected a factor > 0 (e.g. 1, 10) or 'max', got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise ConfigError(f"--speed: expected a factor > 0 (e.g. 1, 10) or 'max', got {text!r}")
-    return v
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``fusion live`` on the ``fusion`` command's sub-parsers."""
-    s = subparsers.add_parser(
-        "live", help="real-time estimation of a log replay or a simulated orbit stream, with a dashboard "
-                     "and an optional Foxglove stream",
-        description="Replays LOG (or, without one, streams the simulator's orbit scenario until stopped) "
-                    "and runs the fixed-lag or iSAM2 estimator incrementally. Magnetometer epochs are "
-                    "batched per keyframe (--keyframe-dt, default 1 s; 0.1 s updates on every 10 Hz "
-                    "epoch where the machine keeps up). Ctrl-C stops cleanly.")
-    s.add_argument("log", nargs="?", default=None, help="MCAP log to replay (default: simulated orbit stream)")
-    s.add_argument("--speed", default="1", help="replay speed, x real time, or 'max' (default 1)")
-    s.add_argument("--estimator", default="fixed-lag", choices=list(LIVE_ESTIMATORS),
-                   help="fixed-lag (bounded memory, default) | isam2 (full history: grows)")
-    s.add_argument("--lag", type=float, default=None, help="fixed-lag window, s (default 10)")
-    s.add_argument("--keyframe-dt", type=float, default=None,
-                   help="keyframe spacing, s (default 1; the magnetometer period gives an update per epoch)")
-    s.add_argument("--duration", type=float, default=None, help="stop after S seconds of stream")
-    s.add_argument("--record", default=None, metavar="OUT.mcap",
-                   help="write the estimates (the fused topics, atomically) when the stream ends or is stopped")
-    s.add_argument("--foxglove", action="store_true", help="serve a Foxglove WebSocket stream")
-    s.add_argument("--host", default=DEFAULT_HOST, help=f"Foxglove server address (default {DEFAULT_HOST})")
-    s.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"Foxglove server port (default {DEFAULT_PORT})")
-    s.add_argument("--seed", type=int, default=0, help="simulated stream: scenario seed (default 0)")
-    s.add_argument("--site", default=None, help="LAT,LON,ALT_M for the reference field of a ground log without one")
-    s.add_argument("--frame", default=None, choices=["eci", "ned", "enu"], help="reference frame (default from the log)")
-    s.add_argument("--gyro", default=None, help="gyro profile (default: the log's, else mpu6050)")
-    s.add_argument("--mag", default=None, help="magnetometer profile (default: the log's, else hmc5883l)")
-    from fusion.live_serial import add_serial_options
-    add_serial_options(s)
-    s.set_defaults(func=cmd_live, imu_topic=None, mag_topic=None, mag_model=None, hard_iron=False)
-    return s
-
-
-def _install_signal_handlers(stop: StopRequest) -> dict:
-    """SIGINT / SIGTERM request a clean stop (main thread only); returns the previous handlers."""
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-    previous = {}
-
-    def handler(signum, _frame):
-        if stop.count >= 2:                 # a third request: give up at once
-            raise KeyboardInterrupt
-        stop.request(signal.Signals(signum).name)
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, handler)
-    return previous
-
-
-def cmd_live(args) -> int:
-    """``fusion live``: see the module docstring."""
-    from fusion.cli import _estimator_config
-    stop = StopRequest()
-    previous = _install_signal_handlers(stop)
-    sinks = []                               # dashboards and the server, closed on every path
-    try:
-        options = LiveOptions(speed=_parse_speed(args.speed), duration_s=args.duration, estimator=args.estimator)
-        if args.record and args.log and os.path.exists(args.record) and os.path.samefile(args.record, args.log):
-            raise ConfigError(f"--record {args.record}: expected an output other than the input log, got the input itself")
-        recorder_class, source_sinks = Recorder, []
-        if getattr(args, "serial", None):    # a board on a serial port (fusion/live_serial.py)
-            from fusion.live_serial import open_serial_source
-            source, config, recorder_class, source_sinks = open_serial_source(args)
-            reader_dropped = {}
-        elif args.log:
-            # streamed from disk in bounded memory (fusion.replay): a day-long log replays like a short one
-            from fusion.replay import StreamReplay, open_stream
-            stream, first, parts, probe = open_stream(args)
-            config, _ = _estimator_config(probe, args)
-            source = StreamReplay(stream, config.frame, first_part=first, parts=parts)
-            reader_dropped = {}
-        else:
-            source = OrbitStream(seed=args.seed, gyro_profile=args.gyro or "mpu6050", mag_profile=args.mag or "hmc5883l")
-            config, _ = _estimator_config(source.position, args)
-            reader_dropped = {}
-        recorder = recorder_class(args.record, f"{options.estimator} (live)", config.frame) if args.record else None
-        dash = RichDashboard() if sys.stdout.isatty() else PlainDashboard()
-        sinks.append(dash)
-        speed = "max" if options.speed is None else f"{options.speed:g}x"
-        dash.note(f"fusion live: {source.description} at {speed}, {options.estimator}, frame {config.frame}, "
-                  f"keyframes every {config.keyframe_dt_s:g} s"
-                  + (f", lag {config.lag_s:g} s" if options.estimator == "fixed-lag" else "")
-                  + ("" if options.duration_s is None else f", for {options.duration_s:g} s")
-                  + "; Ctrl-C stops")
-        if args.foxglove:
-            fox = FoxglovePublisher(args.host, args.port, config.frame, truth=source.has_truth)
-            sinks.append(fox)
-            dash.note(f"Foxglove: {fox.url} (Foxglove app -> Open connection -> Foxglove WebSocket; 3D panel, "
-                      f"display frame {config.frame}, frames {BODY_FRAME!r}"
-                      + (f" and {TRUTH_BODY_FRAME!r}" if source.has_truth else "") + ")")
-        session = LiveSession(source, config, options, sinks + source_sinks + ([recorder] if recorder is not None else []),
-                              stop=stop, reader_dropped=reader_dropped)
-        summary = session.run()
-        for s in sinks:
-            s.close()
-        sinks = []
-        if recorder is not None:
-            summary.record = recorder.close()
-            summary.record_epochs = recorder.epochs if summary.record else 0
-            if summary.record is None:
-                print(f"--record {args.record}: nothing written, no estimate yet (stopped before the first keyframe)",
-                      flush=True)
-        print(summary.format(), flush=True)
-        for line in source.summary_lines() if hasattr(source, "summary_lines") else []:
-            print(line, flush=True)
-        return 0
-    finally:
-        for s in sinks:                      # an error path: release the server and the terminal (no record)
-            try:
-                s.close()
-            except Exception:
-                pass
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-
-
-def main(argv=None) -> int:
-    """``python -m fusion.live [LOG] [options]``: the ``live`` sub-command on its own (same options)."""
-    from fusion.errors import FusionError
-    parser = argparse.ArgumentParser(prog="python -m fusion.live")
-    add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["live"] + list(sys.argv[1:] if argv is None else argv))
-    try:
-        return int(args.func(args) or 0)
-    except FusionError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def open_source(log=None, options=None, *, serial=None, seed: int = 0, site=None, warn=None):
+    """(source, Setup, recorder class, extra sinks) of a live session: a board on a serial port
+    (``serial``, a ``fusion.live_serial.SerialOptions``), a log streamed from disk (``log``), else the
+    simulated orbit stream (``seed``); the configuration is ``options`` (``RunOptions``) resolved against
+    the source's first data (``fusion.estimators.setup.resolve``); ``warn`` gets each setup warning."""
+    from fusion.estimators.setup import RunOptions, resolve
+    options = options or RunOptions()
+    if serial is not None:              # fusion/live_serial.py
+        from fusion.live_serial import open_serial_source
+        return open_serial_source(serial, options, site=site, warn=warn)
+    if log:
+        # streamed from disk in bounded memory (fusion.replay): a day-long log replays like a short one
+        from fusion.replay import StreamReplay, open_stream
+        stream, first, parts, probe = open_stream(log, site=site)
+        setup = resolve(probe, options)
+        source = StreamReplay(stream, setup.config.frame, first_part=first, parts=parts)
+    else:
+        source = OrbitStream(seed=seed, gyro_profile=options.gyro_profile or "mpu6050",
+                             mag_profile=options.mag_profile or "hmc5883l")
+        setup = resolve(source.position, options)
+    for w in setup.warnings if warn is not None else ():
+        warn(w)
+    return source, setup, Recorder, []

@@ -57,6 +57,7 @@ import queue
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Iterator, Optional
 
 import numpy as np
@@ -500,38 +501,35 @@ def serial_recorder(source: SerialSource):
     return SerialRecorder
 
 
-def add_serial_options(s) -> None:
-    """``fusion live``'s serial options (registered by ``fusion.live.add_parser``)."""
-    s.add_argument("--serial", default=None, metavar="PORT",
-                   help="read a board's lines from a serial port (e.g. /dev/ttyACM0) instead of a log; needs --site")
-    s.add_argument("--baud", type=int, default=DEFAULT_BAUD, help=f"serial baud rate (default {DEFAULT_BAUD}, the thesis firmware's)")
-    s.add_argument("--format", default="thesis", choices=["thesis", "csv"], dest="line_format",
-                   help="line format: thesis (the firmware's printf) | csv (a header naming columns and units)")
-    s.add_argument("--period", type=float, default=DEFAULT_PERIOD_S,
-                   help=f"the firmware's line period, s, checked against the arrivals (default {DEFAULT_PERIOD_S:g})")
-    s.add_argument("--gyro-z-fill", type=float, default=None, metavar="DEG_S",
-                   help="thesis lines: the z rate to write for the firmware's 'Z: f' (e.g. 0: no rotation about z)")
-    s.add_argument("--mag-units", default="counts", choices=["counts", "mG"],
-                   help="thesis lines: the magnetometer values are HMC5883L counts (default) or mG as labelled")
+@dataclass(frozen=True)
+class SerialOptions:
+    """A board on a serial port: the port, its baud rate, the line format (``logs.serial_lines``: thesis |
+    csv), the firmware's line period, and for thesis lines the z-rate fill and the magnetometer units."""
+
+    port: str
+    baud: int = DEFAULT_BAUD
+    line_format: str = "thesis"
+    period_s: float = DEFAULT_PERIOD_S
+    gyro_z_fill_deg_s: Optional[float] = None
+    mag_units: str = "counts"
 
 
-def open_serial_source(args):
-    """(source, config, recorder class, extra sinks) for ``fusion live --serial``."""
+def open_serial_source(serial: SerialOptions, options=None, *, site=None, warn=None):
+    """(source, Setup, recorder class, extra sinks) for ``fusion live --serial``: the board's stream and
+    the configuration of ``options`` (``RunOptions``) resolved against it, a short ground alignment."""
     import dataclasses
 
-    from fusion.cli import _estimator_config, _parse_site
+    from fusion.estimators.setup import RunOptions, resolve
     from logs.serial_lines import line_parser
-    if args.log:
-        raise ConfigError(f"--serial {args.serial}: expected either a log to replay or a serial port, got both "
-                          f"({args.log})")
-    if str(args.speed) not in ("1", "1.0"):
-        raise ConfigError(f"--speed: a serial port runs in real time, expected 1 (the default), got {args.speed!r}")
-    if args.frame not in (None, "ned", "enu"):
-        raise ConfigError(f"--frame: a board on the ground uses 'ned' or 'enu', got {args.frame!r}")
-    parser = line_parser(args.line_format, mag_units=args.mag_units, gyro_z_fill_deg_s=args.gyro_z_fill)
-    site = _parse_site(args.site) if args.site else None
-    source = SerialSource(args.serial, parser, site=site, baud=args.baud, period_s=args.period)
-    config, _ = _estimator_config(source.position, args)
-    config = dataclasses.replace(config, align_window_s=min(config.align_window_s, GROUND_ALIGN_WINDOW_S))
+    options = options or RunOptions()
+    if options.frame not in (None, "ned", "enu"):
+        raise ConfigError(f"--frame: a board on the ground uses 'ned' or 'enu', got {options.frame!r}")
+    parser = line_parser(serial.line_format, mag_units=serial.mag_units, gyro_z_fill_deg_s=serial.gyro_z_fill_deg_s)
+    source = SerialSource(serial.port, parser, site=site, baud=serial.baud, period_s=serial.period_s)
+    setup = resolve(source.position, options)
+    for w in setup.warnings if warn is not None else ():
+        warn(w)
+    config = dataclasses.replace(setup.config, align_window_s=min(setup.config.align_window_s, GROUND_ALIGN_WINDOW_S))
+    setup = dataclasses.replace(setup, config=config)
     source.config = config
-    return source, config, serial_recorder(source), [SerialNotes(source)]
+    return source, setup, serial_recorder(source), [SerialNotes(source)]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass
 from typing import Iterator, Optional
 
 import numpy as np
@@ -159,37 +160,52 @@ class StreamingRecorder:
         self._w.abort()
 
 
-def open_stream(args):
+def open_stream(log, *, site=None, imu_topic=None, mag_topic=None):
     """(LogStream, its first part, the rest of the parts, a probe Measurements for the configuration)."""
-    from fusion.cli import _parse_site
     from logs.reader import LogStream
-    site = _parse_site(args.site) if getattr(args, "site", None) else None
-    stream = LogStream(args.log, imu_topic=getattr(args, "imu_topic", None), mag_topic=getattr(args, "mag_topic", None),
-                       site=site)
+    stream = LogStream(log, imu_topic=imu_topic, mag_topic=mag_topic, site=site)
     parts = stream.parts()
     first = next(parts, None)
     if first is None:
         from fusion.errors import LogError
-        raise LogError(f"{args.log}: expected gyro and magnetometer messages, got none")
+        raise LogError(f"{log}: expected gyro and magnetometer messages, got none")
     return stream, first, parts, stream.probe(first)
 
 
-def run_streamed(args) -> int:
-    """``fusion run --stream``: the fixed-lag smoother over a streamed replay at full speed, estimates
-    written as they come (``logs.writer.FusedStreamWriter``); prints progress and the live summary."""
-    from pathlib import Path
+@dataclass(frozen=True)
+class StreamedRun:
+    """A ``run_streamed``: the live summary (``record`` = the output, None when nothing was written),
+    the resolved setup, the wall time and the reader's notes."""
 
-    from fusion.cli import _estimator_config
+    summary: object                 # fusion.live.LiveSummary
+    setup: object                   # fusion.estimators.setup.Setup
+    wall_time_s: float
+    reader_notes: dict
+
+    def as_dict(self) -> dict:
+        from fusion.metrics import _jsonable
+        d = summary_dict(self.summary)
+        d["wall_time_s"] = self.wall_time_s
+        d["reader_notes"] = {k: v for k, v in self.reader_notes.items() if k not in ("scenario",)}
+        return _jsonable(d)
+
+
+def run_streamed(log, out, options=None, *, site=None, imu_topic=None, mag_topic=None, warn=None) -> StreamedRun:
+    """``fusion run --stream``: the fixed-lag smoother over a streamed replay of ``log`` at full speed, the
+    estimates written to ``out`` as they come (``logs.writer.FusedStreamWriter``); progress on stderr.
+    ``options`` are the run's ``RunOptions`` (resolved with the first part of the log); ``warn`` gets
+    each of the setup's warnings before the run starts."""
+    from fusion.estimators.setup import RunOptions, resolve
     from fusion.live import LiveOptions, LiveSession
-    if args.estimator != "fixed-lag":
-        raise ConfigError(f"--stream: expected --estimator fixed-lag (the bounded-memory smoother), got {args.estimator!r}")
-    for opt in ("mag_calibration", "noise_from_log", "hard_iron"):
-        if getattr(args, opt, None):
-            raise ConfigError(f"--stream: --{opt.replace('_', '-')} needs the whole log; run without --stream")
-    src = Path(args.log)
-    out = Path(args.output) if args.output else src.with_name(src.stem + ".fused.mcap")
-    stream, first, parts, probe = open_stream(args)
-    config, _ = _estimator_config(probe, args)
+    options = options or RunOptions()
+    for flag, on in (("noise_from_log", options.noise_from_log), ("hard_iron", options.hard_iron)):
+        if on:
+            raise ConfigError(f"--stream: --{flag.replace('_', '-')} needs the whole log; run without --stream")
+    stream, first, parts, probe = open_stream(log, site=site, imu_topic=imu_topic, mag_topic=mag_topic)
+    setup = resolve(probe, options)
+    for w in setup.warnings if warn is not None else ():
+        warn(w)
+    config = setup.config
     source = StreamReplay(stream, config.frame, first_part=first, parts=parts)
     recorder = StreamingRecorder(str(out), "fixed-lag (streamed)", config.frame)
     progress = _Progress()
@@ -202,16 +218,7 @@ def run_streamed(args) -> int:
         raise
     summary.record = recorder.close()
     summary.record_epochs = recorder.epochs if summary.record else 0
-    print(summary.format(), flush=True)
-    if args.json:
-        d = summary_dict(summary)
-        d["wall_time_s"] = time.perf_counter() - t0
-        d["reader_notes"] = {k: v for k, v in stream.notes.items() if k not in ("scenario",)}
-        from fusion.cli import _emit_json
-        from fusion.metrics import _jsonable
-        _emit_json(_jsonable(d), args.json)
-    print(f"output: {summary.record or '(nothing written: no estimate)'}")
-    return 0
+    return StreamedRun(summary, setup, time.perf_counter() - t0, dict(stream.notes))
 
 
 PROGRESS_EVERY_S = 600.0        # one progress line per 10 minutes of log

@@ -168,3 +168,14 @@ def write_compare_plots(meas: Measurements, estimates: dict[str, Estimate], out_
     b_ref = reference_field_T(meas, frame, meas.mag_t_ns)
     paths.append(plot_mag_residuals(meas, estimates, b_ref, out_dir / "mag_residuals.png", mag_sigma_T))
     return paths
+
+
+def emit_json(obj, path) -> None:
+    """``obj`` as indented JSON on stdout (``path`` None or ``'-'``) or written atomically to ``path``."""
+    import json
+    text = json.dumps(obj, indent=2, sort_keys=False, allow_nan=True)
+    if path in (None, "-"):
+        print(text)
+        return
+    from fusion.atomic import atomic_write_text
+    atomic_write_text(Path(path), text + "\n")

@@ -828,7 +828,7 @@ def write_figures(res: ThesisResult, out_dir) -> list[Path]:
 # ----------------------------------------------------------------------------- the command
 
 def cmd_thesis(args) -> int:
-    from fusion.cli import _emit_json
+    from fusion.report import emit_json
     if args.json not in (None, "-") and not Path(args.json).parent.exists():
         raise ConfigError(f"--json {args.json}: expected an existing folder, got none at {Path(args.json).parent}")
 
@@ -843,7 +843,7 @@ def cmd_thesis(args) -> int:
     print(format_table(res.numbers))
     print("figures: " + ", ".join(str(p) for p in paths))
     if args.json:
-        _emit_json(res.numbers, args.json)
+        emit_json(res.numbers, args.json)
     return 0
 
 

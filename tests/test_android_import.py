@@ -16,7 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusion.errors import ConfigError, LogError
-from fusion.importcli import add_parsers
+from fusion.cli.imports import add_parsers
 from logs.importers.android import INRIA_SITE, read_android
 from logs.reader import read_log, scan_mcap
 

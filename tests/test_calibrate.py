@@ -19,7 +19,10 @@ from fusion.calibrate import (apply_mag_calibration, calibration_from_dict, fit_
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators import EstimatorConfig, get_estimator
 from fusion.estimators.graph import build_problem, with_declination
-from fusion.importcli import add_parsers, apply_run_options, run_config_overrides
+from fusion import api
+from fusion.cli import build_parser
+from fusion.cli.imports import add_parsers
+from fusion.cli.options import run_options
 from fusion.simulate import simulate
 from fusion.simulate.profiles import HMC5883L
 from logs.writer import write_log
@@ -62,9 +65,11 @@ def test_apply_and_json_round_trip(iron_orbit, tmp_path):
     err = np.linalg.norm(fixed.b_body_T - b_true, axis=1)
     assert np.sqrt(np.mean(err**2)) < 600e-9               # 3-D error: sqrt(3) x 200 nT noise + counts
     assert fixed.notes["mag_calibration"]["model"] == "full"
-    # the CLI route: --mag-calibration CAL.json
-    args = argparse.Namespace(mag_calibration=str(path))
-    np.testing.assert_array_equal(apply_run_options(iron_orbit, args).b_body_T, fixed.b_body_T)
+    # the CLI route: --mag-calibration CAL.json (fusion.api.read_log, as `fusion run` reads its log); the log
+    # stores the field as float64 tesla, so the round trip through the file is exact
+    log = tmp_path / "iron.mcap"
+    write_log(log, iron_orbit)
+    np.testing.assert_array_equal(api.read_log(log, mag_calibration=path).b_body_T, fixed.b_body_T)
 
 
 def test_calibration_file_errors(tmp_path):
@@ -165,8 +170,8 @@ def test_declination_config_rules():
         EstimatorConfig(frame="eci", declination_deg=0.0)
     with pytest.raises(ConfigError, match="mag_model 'yaw'"):
         EstimatorConfig(frame="eci", mag_model="yaw")
-    args = argparse.Namespace(declination=0.0, no_gravity=True, noise_from_log=False)
-    assert run_config_overrides(args) == {"declination_deg": 0.0, "gravity": False}
+    opts = run_options(build_parser().parse_args(["run", "x.mcap", "--declination", "0", "--no-gravity"]))
+    assert (opts.declination_deg, opts.gravity, opts.noise_from_log) == (0.0, False, False)
 
 
 @pytest.fixture(scope="module")

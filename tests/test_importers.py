@@ -14,7 +14,7 @@ import pytest
 from fusion.errors import ConfigError, EstimationError, LogError
 from fusion.estimators import EstimatorConfig
 from fusion.estimators.graph import build_problem
-from fusion.importcli import add_parsers
+from fusion.cli.imports import add_parsers
 from logs.importers import write_imported
 from logs.importers.csv import read_csv
 from logs.importers.serial import HMC5883L_LSB_PER_GAUSS, read_serial

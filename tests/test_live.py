@@ -4,7 +4,6 @@ stream is the simulator's orbit cut into continuous blocks, a Foxglove client se
 and SIGINT during a recorded replay leaves a readable MCAP with exit status 0."""
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import asyncio
 import json
@@ -22,7 +21,6 @@ from scipy.spatial.transform import Rotation
 from websockets.asyncio.client import connect
 
 from fusion import field, live
-from fusion.cli import build_parser
 from fusion.cli import main as cli_main
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.field import default_frame
@@ -42,18 +40,8 @@ def orbit_log(tmp_path_factory) -> Path:
     return path
 
 
-def _live_args(*argv) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    live.add_parser(parser.add_subparsers(dest="command"))
-    return parser.parse_args(["live", *map(str, argv)])
-
-
 def _live_command() -> list[str]:
-    """``python -m fusion live`` once fusion.cli registers the sub-command, else the module's own entry."""
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    if "live" in sub.choices:
-        return [sys.executable, "-m", "fusion", "live"]
-    return [sys.executable, "-m", "fusion.live"]
+    return [sys.executable, "-m", "fusion", "live"]
 
 
 def _assert_same_estimates(got, want) -> None:
@@ -87,8 +75,8 @@ def test_tail_is_indexed_globally_and_forgets():
 def test_max_speed_replay_equals_fixed_lag_run(orbit_log, tmp_path, capsys):
     run_out, live_out = tmp_path / "run.mcap", tmp_path / "live.mcap"
     assert cli_main(["run", str(orbit_log), "--estimator", "fixed-lag", "--lag", str(LAG_S), "-o", str(run_out)]) == 0
-    args = _live_args(orbit_log, "--speed", "max", "--estimator", "fixed-lag", "--lag", LAG_S, "--record", live_out)
-    assert args.func(args) == 0
+    assert cli_main(["live", str(orbit_log), "--speed", "max", "--estimator", "fixed-lag", "--lag", str(LAG_S),
+                     "--record", str(live_out)]) == 0
     out = capsys.readouterr().out
     assert "fusion live summary" in out and "update latency" in out and "end of the log" in out
     batch, rec = read_fused(run_out), read_fused(live_out)

@@ -134,7 +134,7 @@ def test_broad_isam2(broad):
 
 def test_broad_import_command(tmp_path):
     _need(BROAD["02"])
-    from fusion.importcli import add_parsers
+    from fusion.cli.imports import add_parsers
     from logs.reader import read_log
     import argparse
     p = argparse.ArgumentParser()

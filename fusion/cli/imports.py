@@ -1,10 +1,5 @@
 """``fusion import px4|rosbag|serial|csv|broad|android`` and ``fusion calibrate-mag``: thin commands over
-``logs.importers`` and ``fusion.calibrate``; plus the run options for real sensors.
-
-Wiring (fusion/cli.py): ``add_parsers(sub)`` in ``build_parser``; for ``run`` / ``compare``,
-``add_run_options(s)`` beside ``_add_estimation_options``, then ``meas = apply_run_options(meas, args)``
-after reading the log and ``over.update(run_config_overrides(args))`` in ``_estimator_config``.
-"""
+``logs.importers`` and ``fusion.calibrate``."""
 from __future__ import annotations
 
 import os
@@ -26,7 +21,7 @@ def _output(args, src: str) -> str:
 
 def _site(args):
     from logs.importers import parse_site
-    return parse_site(args.site) if getattr(args, "site", None) else None
+    return parse_site(args.site) if args.site else None
 
 
 def _finish(imported, out: str, src: str) -> int:
@@ -100,47 +95,6 @@ def cmd_calibrate_mag(args) -> int:
     print(f"output: {out}  (apply with: fusion run {src} --mag-calibration {out})")
     return 0
 
-
-# ----------------------------------------------------------------------------- run options
-
-def add_run_options(s) -> None:
-    """Options of ``run`` / ``compare`` for real sensors (see module docstring for the wiring)."""
-    s.add_argument("--mag-calibration", default=None, metavar="CAL.json",
-                   help="apply a hard/soft-iron calibration (from `fusion calibrate-mag`) to the magnetometer")
-    s.add_argument("--declination", type=float, default=None, metavar="DEG",
-                   help="ned/enu: rotate the IGRF field to this declination (0: a magnetic-north frame)")
-    s.add_argument("--no-gravity", action="store_true",
-                   help="do not use the accelerometer's gravity direction (ground logs use it by default)")
-    s.add_argument("--noise-from-log", action="store_true",
-                   help="gyro white noise from the log's rest phases and a magnetometer sigma from its field "
-                        "disturbance (fusion.calibrate.real_sensor_noise), instead of the sensor profiles")
-
-
-def apply_run_options(meas, args):
-    """The Measurements with ``--mag-calibration`` applied (unchanged without it)."""
-    path = getattr(args, "mag_calibration", None)
-    if not path:
-        return meas
-    from fusion.calibrate import apply_mag_calibration, load_mag_calibration
-    return apply_mag_calibration(meas, load_mag_calibration(path))
-
-
-def run_config_overrides(args, meas=None, keyframe_dt_s: float = 1.0) -> dict:
-    """EstimatorConfig overrides of ``add_run_options``'s options."""
-    over: dict = {}
-    if getattr(args, "declination", None) is not None:
-        over["declination_deg"] = float(args.declination)
-    if getattr(args, "no_gravity", False):
-        over["gravity"] = False
-    if getattr(args, "noise_from_log", False):
-        if meas is None:
-            raise ConfigError("--noise-from-log: the measurements are needed (pass meas=)")
-        from fusion.calibrate import real_sensor_noise
-        over.update(real_sensor_noise(meas, keyframe_dt_s).overrides())
-    return over
-
-
-# ----------------------------------------------------------------------------- parsers
 
 def add_parsers(sub) -> None:
     """``import`` (with px4, rosbag, serial, csv, broad, android) and ``calibrate-mag`` on the ``fusion`` parser."""

@@ -1,0 +1,72 @@
+"""The estimating commands' flags and the one place they become ``RunOptions`` (``run_options``)."""
+from __future__ import annotations
+
+from fusion.cli.common import print_warnings
+
+
+def add_estimation_options(s) -> None:
+    """Options shared by the commands that estimate (run, compare)."""
+    s.add_argument("--site", default=None, help="LAT,LON,ALT_M for the reference field (ground tests)")
+    s.add_argument("--frame", default=None, choices=["eci", "ned", "enu"], help="reference frame (default from the log)")
+    s.add_argument("--imu-topic", default=None)
+    s.add_argument("--mag-topic", default=None)
+    s.add_argument("--gyro", default=None, help="gyro profile for the noise model (default: the log's, else mpu6050)")
+    s.add_argument("--mag", default=None, help="magnetometer profile (default: the log's, else hmc5883l)")
+    s.add_argument("--keyframe-dt", type=float, default=None, help="keyframe spacing, s (default 1)")
+    s.add_argument("--lag", type=float, default=None, help="fixed-lag window, s (default 10)")
+    s.add_argument("--keyframe-max-angle", type=float, default=None, metavar="DEG",
+                   help="also place a keyframe when the gyro turned this far since the last (graph estimators "
+                        "in memory; default: by time only)")
+    s.add_argument("--mag-model", default=None, choices=["field", "heading", "yaw"],
+                   help="field: 3-D field factors (default); heading: the thesis's tilt-compensated compass (ned, needs "
+                        "an accelerometer); yaw: magnetometer for heading only, tilt from gravity (ned/enu)")
+    s.add_argument("--hard-iron", action="store_true", help="estimate a constant hard-iron offset (slower: a Python factor)")
+    s.add_argument("--noise", default=None, metavar="NOISE.yaml", help="noise model from `fusion characterize --out`")
+    s.add_argument("--field-model", default=None, choices=["auto", "igrf", "local"],
+                   help="reference field: local = a constant field measured in the log (ground), igrf = IGRF-14; "
+                        "auto (default): local on the ground for a sensor the log does not name, else IGRF-14")
+    s.add_argument("--mag-calibration", default=None, metavar="CAL.json",
+                   help="apply a hard/soft-iron calibration (from `fusion calibrate-mag`) to the magnetometer")
+    s.add_argument("--declination", type=float, default=None, metavar="DEG",
+                   help="ned/enu: rotate the IGRF field to this declination (0: a magnetic-north frame)")
+    s.add_argument("--no-gravity", action="store_true",
+                   help="do not use the accelerometer's gravity direction (ground logs use it by default)")
+    s.add_argument("--noise-from-log", action="store_true",
+                   help="gyro white noise from the log's rest phases and a magnetometer sigma from its field "
+                        "disturbance (fusion.calibrate.real_sensor_noise), instead of the sensor profiles")
+
+
+def run_options(args):
+    """The RunOptions of a command's flags: the one place a Namespace becomes options (a command without
+    a flag leaves its field unsaid)."""
+    from fusion.estimators.setup import RunOptions
+    return RunOptions(frame=getattr(args, "frame", None), gyro_profile=getattr(args, "gyro", None),
+                      mag_profile=getattr(args, "mag", None), noise_file=getattr(args, "noise", None),
+                      noise_from_log=bool(getattr(args, "noise_from_log", False)),
+                      keyframe_dt_s=getattr(args, "keyframe_dt", None) or None, lag_s=getattr(args, "lag", None) or None,
+                      keyframe_max_angle_deg=getattr(args, "keyframe_max_angle", None),
+                      mag_model=getattr(args, "mag_model", None), hard_iron=bool(getattr(args, "hard_iron", False)),
+                      declination_deg=getattr(args, "declination", None),
+                      gravity=not bool(getattr(args, "no_gravity", False)),
+                      field_model=getattr(args, "field_model", None) or "auto")
+
+
+def site_of(args):
+    """``--site`` as a Site (None when not given)."""
+    from fusion.frames import parse_site
+    return parse_site(args.site) if getattr(args, "site", None) else None
+
+
+def read_for_run(args):
+    """The log of ``run`` / ``compare`` (with ``--mag-calibration`` applied)."""
+    from fusion import api
+    return api.read_log(args.log, site=site_of(args), imu_topic=args.imu_topic, mag_topic=args.mag_topic,
+                        mag_calibration=getattr(args, "mag_calibration", None))
+
+
+def resolve_setup(meas, args):
+    """``fusion.estimators.setup.resolve`` of the log and the flags; its warnings printed once here."""
+    from fusion.estimators.setup import resolve
+    setup = resolve(meas, run_options(args))
+    print_warnings(setup.warnings)
+    return setup
