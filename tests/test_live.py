@@ -21,6 +21,8 @@ from scipy.spatial.transform import Rotation
 from websockets.asyncio.client import connect
 
 from fusion import field, live
+from fusion.live.problem import _Tail
+from fusion.live.sinks import FOXGLOVE_TOPICS, FOXGLOVE_TRUTH_TOPICS
 from fusion.cli import main as cli_main
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.field import default_frame
@@ -58,7 +60,7 @@ def _batch_filtered(meas, config, estimator):
 
 
 def test_tail_is_indexed_globally_and_forgets():
-    t = live._Tail((3,))
+    t = _Tail((3,))
     t.append(np.arange(3000.0).reshape(1000, 3))
     t.drop_before(990)
     t.append(np.full((600, 3), -1.0))
@@ -255,7 +257,7 @@ def test_foxglove_client_sees_the_fused_file_topics_and_the_layout_resolves_on_t
     async def client():
         async with connect(f"ws://127.0.0.1:{pub.port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
             channels: dict = {}
-            while not set(live.FOXGLOVE_TOPICS + live.FOXGLOVE_TRUTH_TOPICS) <= {c["topic"] for c in channels.values()}:
+            while not set(FOXGLOVE_TOPICS + FOXGLOVE_TRUTH_TOPICS) <= {c["topic"] for c in channels.values()}:
                 msg = await asyncio.wait_for(ws.recv(), 10.0)
                 if isinstance(msg, str) and json.loads(msg)["op"] == "advertise":
                     channels.update({c["id"]: c for c in json.loads(msg)["channels"]})

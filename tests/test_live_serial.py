@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from fusion.cli import main as cli_main
 from fusion.errors import LogError
-from fusion.live_serial import LineClock
+from fusion.live.line_clock import LineClock
 from fusion.simulate import simulate
 from fusion.units import DEG_H_PER_RAD_S
 from logs.reader import read_fused, read_log, scan_mcap

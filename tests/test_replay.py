@@ -1,5 +1,5 @@
 """Bounded-memory replay (issue #10, resource bounds): ``logs.reader.LogStream`` reads a log part by part,
-``fusion.replay.StreamReplay`` cuts the parts into the live engine's blocks, and ``fusion run --stream``
+``fusion.live.sources.StreamReplay`` cuts the parts into the live engine's blocks, and ``fusion run --stream``
 writes the estimates as they come (``logs.writer.FusedStreamWriter``).
 
 Equality is exact (same samples, same order, same float operations): the streamed path changes where
@@ -16,7 +16,7 @@ import pytest
 
 from fusion.cli import main
 from fusion.live import LogReplay
-from fusion.replay import StreamReplay
+from fusion.live.sources import StreamReplay
 from logs.reader import LogStream, read_fused, read_log
 
 

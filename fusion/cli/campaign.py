@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fusion.cli.common import Progress, fmt3, table
+from fusion.cli.common import Progress, table
+from fusion.units import fmt3
 
 
 def _print_aggregate(agg: dict) -> None:

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 from fusion.errors import ConfigError
-from fusion.units import fmt3  # noqa: F401  (math only: --help stays light)
 
 
 def parse_date_ns(text: str) -> int:

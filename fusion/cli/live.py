@@ -46,7 +46,7 @@ def _serial_options(args):
     """``--serial`` and its options (None without ``--serial``); the flags that contradict a port fail here."""
     if not args.serial:
         return None
-    from fusion.live_serial import SerialOptions
+    from fusion.live.serial import SerialOptions
     if args.log:
         raise ConfigError(f"--serial {args.serial}: expected either a log to replay or a serial port, got both "
                           f"({args.log})")
@@ -114,7 +114,7 @@ def cmd_live(args) -> int:
 
 def add_parser(sub) -> None:
     from fusion.live import DEFAULT_HOST, DEFAULT_PORT, LIVE_ESTIMATORS
-    from fusion.live_serial import DEFAULT_BAUD, DEFAULT_PERIOD_S
+    from fusion.live.serial import DEFAULT_BAUD, DEFAULT_PERIOD_S
     s = sub.add_parser(
         "live", help="real-time estimation of a log replay or a simulated orbit stream, with a dashboard "
                      "and an optional Foxglove stream",
@@ -140,7 +140,7 @@ def add_parser(sub) -> None:
     s.add_argument("--frame", default=None, choices=["eci", "ned", "enu"], help="reference frame (default from the log)")
     s.add_argument("--gyro", default=None, help="gyro profile (default: the log's, else mpu6050)")
     s.add_argument("--mag", default=None, help="magnetometer profile (default: the log's, else hmc5883l)")
-    # a board on a serial port (fusion/live_serial.py)
+    # a board on a serial port (fusion/live/serial.py)
     s.add_argument("--serial", default=None, metavar="PORT",
                    help="read a board's lines from a serial port (e.g. /dev/ttyACM0) instead of a log; needs --site")
     s.add_argument("--baud", type=int, default=DEFAULT_BAUD, help=f"serial baud rate (default {DEFAULT_BAUD}, the thesis firmware's)")

@@ -1,5 +1,5 @@
 """``fusion live --serial PORT``: a board printing gyro + magnetometer lines on a serial port, as one more
-source of the live engine (``fusion.live.LiveSession``: the same estimator, dashboard, Foxglove stream and
+source of the live engine (``fusion.live.session.LiveSession``: the same estimator, dashboard, Foxglove stream and
 ``--record``).
 
     fusion live --serial /dev/ttyACM0 --site 19.43,-99.13,2240 --gyro-z-fill 0 [--baud 9600]
@@ -7,7 +7,7 @@ source of the live engine (``fusion.live.LiveSession``: the same estimator, dash
 
 Lines: ``logs.serial_lines`` (the thesis firmware's printf line, as ``fusion import serial`` reads it, or
 a CSV with a header naming columns and units). The port: pyserial, read in the source's background
-thread (``fusion.live._Prefetch``), ``BLOCK_S`` = 0.5 s of lines handed to the session at a time (so the
+thread (``fusion.live.sources._Prefetch``), ``BLOCK_S`` = 0.5 s of lines handed to the session at a time (so the
 estimate trails the board by about half a second; the per-block IGRF call, ~25 ms, stays out of the
 update latency).
 
@@ -63,132 +63,19 @@ from typing import Iterator, Optional
 import numpy as np
 
 from fusion.errors import ConfigError, LogError
+from fusion.live.line_clock import LineClock
+from fusion.live.recorder import Recorder
+from fusion.live.sources import Block, _with_reference
 
 BLOCK_S = 0.5                    # lines handed to the session per block
 HANDOVER_MARGIN_S = 0.005       # a block is handed over this long after its end (a line stamped just before)
 READ_TIMEOUT_S = 0.02            # pyserial read timeout (the thread checks the block end this often)
 REOPEN_EVERY_S = 0.25            # reopen attempts while the device is away
 MAX_LINE_BYTES = 1024            # longer without a newline: a flood of noise, discarded as partial
-LATE_TOLERANCE = 0.9             # of a period: lateness tolerated before a line counts as dropped
-EARLY = 0.5                      # of a period: a line this soon after a gap shows the gap was a late read
-ENVELOPE_PULL = 0.02             # per line: how fast the envelope follows late arrivals (period error)
-WARM_UP_LINES = 20               # lines that measure the period before any gap is counted
-PERIOD_WARN = 0.05               # measured period this far from --period: reported
 GROUND_ALIGN_WINDOW_S = 5.0
 REFERENCE_EVERY_S = 3600.0       # the site's IGRF reference is recomputed this often
 DEFAULT_BAUD = 9600              # the thesis firmware's
 DEFAULT_PERIOD_S = 0.05
-
-
-class LineClock:
-    """The arrival times against the firmware's period: gaps, dropped lines, measured period, jitter."""
-
-    def __init__(self, period_s: float):
-        self.nominal_ns = period_s * 1e9
-        self.period_ns = self.nominal_ns
-        self._E: Optional[float] = None         # envelope: expected arrival of the last line
-        self._prev: Optional[int] = None
-        self._after_disconnect = False
-        self._intervals: deque = deque(maxlen=400)       # single-step intervals (the period's spread)
-        self._all: deque = deque(maxlen=400)             # every interval (the period kept)
-        self._warm: Optional[list] = []
-        self._last_gap: Optional[tuple] = None
-        self._n_int = 0
-        self._sum = self._sum2 = 0.0
-        self.lines = 0
-        self.gaps = 0
-        self.dropped = 0
-        self.missed_disconnected = 0
-        self.period_warning: Optional[str] = None
-
-    def mark_disconnect(self) -> None:
-        self._after_disconnect = True
-
-    def arrive(self, t_ns: int) -> int:
-        """Count one well-formed line stamped ``t_ns``; returns the lines missed just before it (0 during
-        the first ``WARM_UP_LINES``, which set the period the rest is counted on, then are counted)."""
-        self.lines += 1
-        if self._warm is not None:
-            self._warm.append((t_ns, self._after_disconnect))
-            self._after_disconnect = False
-            if len(self._warm) < WARM_UP_LINES:
-                return 0
-            warm, self._warm = self._warm, None
-            self._check_period(np.diff([t for t, _ in warm]))
-            for t, away in warm:
-                self._after_disconnect = away
-                self._count(t)
-            return 0
-        return self._count(t_ns)
-
-    def _count(self, t_ns: int) -> int:
-        if self._E is None:
-            self._E, self._prev = float(t_ns), t_ns
-            return 0
-        P = self.period_ns
-        x = (t_ns - self._E) / P
-        if x < EARLY and self._last_gap is not None:
-            # a line this early after a "gap": the line before was read late (> LATE_TOLERANCE), not
-            # preceded by lost ones; the gap is taken back
-            kind, n = self._last_gap
-            if kind == "away":
-                self.missed_disconnected -= n
-            else:
-                self.gaps -= 1
-                self.dropped -= n
-        self._last_gap = None
-        m = max(1, math.floor(x + 1.0 - LATE_TOLERANCE))
-        pred = self._E + m * P
-        r = t_ns - pred
-        self._E = float(t_ns) if r < 0 else pred + ENVELOPE_PULL * r
-        dt = t_ns - self._prev
-        self._prev = t_ns
-        self._all.append(dt)
-        if len(self._all) % 100 == 0:
-            self._check_period(np.asarray(self._all))
-        missed = m - 1
-        if self._after_disconnect:
-            self._after_disconnect = False
-            self.missed_disconnected += missed
-            self._last_gap = ("away", missed) if missed else None
-            return missed
-        if missed:
-            self.gaps += 1
-            self.dropped += missed
-            self._last_gap = ("gap", missed)
-        elif 0.5 * P < dt < 1.5 * P:
-            self._intervals.append(dt)
-            self._n_int += 1
-            d = dt - P
-            self._sum += d
-            self._sum2 += d * d
-        return missed
-
-    def _check_period(self, intervals_ns) -> None:
-        x = np.asarray(intervals_ns, dtype=float)
-        x = x[x > 0]
-        if not len(x):
-            return
-        med = float(np.median(x))
-        if abs(med - self.nominal_ns) > PERIOD_WARN * self.nominal_ns:
-            if self.period_warning is None:
-                self.period_warning = (f"measured line period {med * 1e-6:.1f} ms, expected {self.nominal_ns * 1e-6:.1f} ms "
-                                       f"(--period): the firmware does not keep it; gaps are counted on the measured one")
-            self.period_ns = med
-        else:
-            self.period_ns = self.nominal_ns
-
-    @property
-    def measured_period_s(self) -> float:
-        return float(np.median(self._intervals)) * 1e-9 if self._intervals else float("nan")
-
-    @property
-    def jitter_ms(self) -> float:
-        """RMS of the single-step intervals' deviation from their mean, ms."""
-        if self._n_int < 2:
-            return float("nan")
-        mean = self._sum / self._n_int
-        return math.sqrt(max(self._sum2 / self._n_int - mean * mean, 0.0)) * 1e-6
 
 
 def _open_port(port: str, baud: int):
@@ -197,7 +84,7 @@ def _open_port(port: str, baud: int):
 
 
 class SerialSource:
-    """A serial port's lines as ``fusion.live.Block``s of ``BLOCK_S`` seconds on the host clock."""
+    """A serial port's lines as ``fusion.live.sources.Block``s of ``BLOCK_S`` seconds on the host clock."""
 
     is_log = False
     has_truth = False
@@ -345,7 +232,6 @@ class SerialSource:
     def blocks(self) -> Iterator:
         """Blocks [a, a + BLOCK_S) on the host clock, each handed over once the host clock passed its end
         (a line stamped before a block already handed over goes into the next one)."""
-        from fusion.live import Block
         reader = threading.Thread(target=self._read_loop, name="fusion-live-serial", daemon=True)
         reader.start()
         a = self.now_ns()
@@ -388,10 +274,9 @@ class SerialSource:
         """The IGRF reference at the site, computed once an hour (``REFERENCE_EVERY_S``): at a fixed
         site it changes by < 0.1 nT a day (secular variation), against the magnetometer's 200 nT noise;
         one ppigrf call (~25 ms) per block would instead hold the interpreter lock beside the updates.
-        Through ``fusion.live._with_reference``, so the frame and declination are the session's own."""
+        Through ``fusion.live.sources._with_reference``, so the frame and declination are the session's own."""
         hour = int((t_ns - self._utc0_ns) // int(REFERENCE_EVERY_S * 1e9))
         if self._ref is None or self._ref[0] != hour:
-            from fusion.live import Block, _with_reference
             one = np.array([t_ns], dtype=np.int64)
             blk = next(_with_reference(iter([Block(t_ns, t_ns + 1, one, np.zeros((1, 3)), one, np.zeros((1, 3)))]),
                                        self.position, self.config))
@@ -485,7 +370,6 @@ class SerialNotes:
 
 def serial_recorder(source: SerialSource):
     """The ``Recorder`` for a serial session: the measurements and the estimate in one file."""
-    from fusion.live import Recorder
 
     class SerialRecorder(Recorder):
         def close(self) -> Optional[str]:

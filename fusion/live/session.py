@@ -1,0 +1,371 @@
+"""The live session: the real-time loop of a source through the estimator into the sinks."""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from typing import Optional
+
+import numpy as np
+
+from fusion.estimators.setup import RunOptions, resolve
+from fusion.live.estimator import LiveEstimator, Update
+from fusion.live.recorder import Recorder
+from fusion.live.serial import open_serial_source
+from fusion.live.sources import (_END, Block, OrbitStream, StreamReplay, _Prefetch, _TruthWindow, _with_reference,
+                                 open_stream)
+from fusion.live.status import LatencyHistogram, LiveOptions, LiveStatus, LiveSummary
+from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
+
+LATE_MESSAGE_S = 0.1             # a message delivered later than this after its due time is late
+BEHIND_WARN_S = 0.5              # say "behind" when the stream is this far behind its schedule
+BEHIND_CLEAR_S = 0.1
+MAX_STEP_NS = 1_000_000_000      # --speed max: stream delivered per loop iteration
+MAX_SLEEP_S = 0.05               # the loop wakes at least this often (signals, dashboard)
+
+
+class StopRequest:
+    """Set by a signal handler or another thread; a second request asks to skip the final flush."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.reason: Optional[str] = None
+        self.count = 0
+
+    def request(self, reason: str = "stop requested") -> None:
+        self.count += 1
+        if self.reason is None:
+            self.reason = reason
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+
+class LiveSession:
+    """The real-time loop: deliver messages on schedule, run every update, feed the sinks.
+
+    ``sinks``: objects with ``on_update(update, session)``, ``on_tick(session)`` (called every loop
+    iteration; the sink decides when to draw), ``note(text)`` (optional) and ``close()``.
+    """
+
+    def __init__(self, source, config, options: LiveOptions = LiveOptions(), sinks=(),
+                 stop: Optional[StopRequest] = None, reader_dropped: Optional[dict] = None):
+        self.source = source
+        self.options = options
+        self.estimator = LiveEstimator(config, options.estimator, source.position)
+        self.config = self.estimator.config
+        self.sinks = list(sinks)
+        self.stop = stop or StopRequest()
+        self.reader_dropped = dict(reader_dropped or {})
+        self.latency = LatencyHistogram()
+        self.solver_latency = LatencyHistogram()
+        self.truth = _TruthWindow()
+        self.last: Optional[Update] = None
+        self.updates = 0
+        self.catch_up_updates = 0
+        self.late_updates = 0
+        self.late_messages = 0
+        self.late_messages_catch_up = 0
+        self.messages = 0
+        self.behind_s = 0.0
+        self.max_behind_s = 0.0
+        self.behind_episodes = 0
+        self.align_ms: Optional[float] = None
+        self.att_err_deg: Optional[float] = None
+        self.bias_err_deg_h: Optional[np.ndarray] = None
+        self._err = {"n": 0, "sum2": 0.0, "max": 0.0}
+        self._behind = False
+        self._catching_up = False
+        self._rate = deque()
+        self._block: Optional[Block] = None
+        self._ig = self._im = 0
+        self._exhausted = False
+        self._t_first_ns: Optional[int] = None
+        self._horizon_ns: Optional[int] = None
+        self._last_stamp_ns: Optional[int] = None
+        self._wall0 = time.perf_counter()
+        self._phase = "aligning"
+        self._pf: Optional[_Prefetch] = None
+        self._warned = 0
+        self._extras_for: Optional[Update] = None        # extras_of: the update the cached rows belong to
+        self._extras = None
+
+    # -- time ------------------------------------------------------------------------------------
+    def _stream_at(self, wall_s: float) -> int:
+        return self._t_first_ns + int((wall_s - self._wall0) * self.options.speed * 1e9)
+
+    def _due(self, t_ns: int) -> float:
+        return self._wall0 + (t_ns - self._t_first_ns) * 1e-9 / self.options.speed
+
+    @property
+    def stream_s(self) -> float:
+        """Stream time of the newest delivered message, s since the first."""
+        if self._t_first_ns is None or self._last_stamp_ns is None:
+            return 0.0
+        return (self._last_stamp_ns - self._t_first_ns) * 1e-9
+
+    # -- blocks ----------------------------------------------------------------------------------
+    def _load_next_block(self) -> None:
+        item = self._pf.get(give_up=self.stop.is_set)
+        if item is _END:                    # stop requested while waiting
+            self._block = None
+            return
+        self._block, self._ig, self._im = item, 0, 0
+        if item is None:
+            self._exhausted = True
+        else:
+            self.truth.push(item)
+
+    def _next_stamp(self) -> Optional[int]:
+        blk = self._block
+        if blk is None:
+            return None
+        cand = [int(a[i]) for a, i in ((blk.gyro_t_ns, self._ig), (blk.mag_t_ns, self._im)) if i < len(a)]
+        return min(cand) if cand else blk.t_end_ns
+
+    def _deliver(self, target_ns: int, now: float) -> None:
+        """Hand every message stamped <= target_ns to the estimator (loading blocks as needed)."""
+        while self._block is not None:
+            blk = self._block
+            g1 = int(np.searchsorted(blk.gyro_t_ns, target_ns, side="right"))
+            m1 = int(np.searchsorted(blk.mag_t_ns, target_ns, side="right"))
+            g0, m0 = self._ig, self._im
+            if g1 > g0 or m1 > m0:
+                acc = None if blk.accel_body_m_s2 is None else blk.accel_body_m_s2[g0:g1]
+                self.estimator.add(blk.gyro_t_ns[g0:g1], blk.omega_body_rad_s[g0:g1], acc,
+                                   blk.mag_t_ns[m0:m1], blk.b_body_T[m0:m1], blk.b_ref_T[m0:m1])
+                n = (g1 - g0) + (m1 - m0)
+                self.messages += n
+                self._last_stamp_ns = max(int(blk.gyro_t_ns[g1 - 1]) if g1 > g0 else -1,
+                                          int(blk.mag_t_ns[m1 - 1]) if m1 > m0 else -1, self._last_stamp_ns or -1)
+                self._rate.append((now, n))
+                while self._rate[0][0] < now - 2.0:        # bounded: the last two seconds only
+                    self._rate.popleft()
+                if self.options.speed is not None:
+                    t_late = self._stream_at(now - LATE_MESSAGE_S)
+                    late = int(np.searchsorted(blk.gyro_t_ns[g0:g1], t_late, side="left")
+                               + np.searchsorted(blk.mag_t_ns[m0:m1], t_late, side="left"))
+                    if self._catching_up:
+                        self.late_messages_catch_up += late
+                    else:
+                        self.late_messages += late
+            self._ig, self._im = g1, m1
+            if g1 == len(blk.gyro_t_ns) and m1 == len(blk.mag_t_ns) and target_ns >= blk.t_end_ns - 1:
+                self._load_next_block()
+                continue
+            return
+
+    # -- updates ---------------------------------------------------------------------------------
+    def _handle(self, updates) -> int:
+        n = 0
+        for upd in updates:
+            n += 1
+            now = time.perf_counter()
+            self.updates += 1
+            if upd.k == 0:
+                self.align_ms = upd.latency_s * 1e3
+                self._phase = "estimating"
+                for w in self.estimator.warnings[self._warned:]:       # a restart after a gyro gap
+                    self._note(f"{w}")
+                self._warned = len(self.estimator.warnings)
+                for w in getattr(self.estimator.prob, "warnings", None) or []:   # build_problem's, on the buffer
+                    self._note(f"live: warning: {w}")
+                self._catching_up = True        # until a loop iteration finds no backlog
+            else:
+                self.latency.add(upd.latency_s)
+                self.solver_latency.add(upd.solver_latency_s)
+                if self._catching_up:
+                    self.catch_up_updates += 1
+                elif self.options.speed is not None and \
+                        now - self._due(upd.data_t_ns) > self.config.keyframe_dt_s / self.options.speed:
+                    self.late_updates += 1
+            self._score(upd)
+            self.last = upd
+            for s in self.sinks:
+                s.on_update(upd, self)
+        return n
+
+    def _score(self, upd: Update) -> None:
+        R_true, b_true = self.truth.at(upd.t_ns)
+        if R_true is not None:
+            from scipy.spatial.transform import Rotation
+            e = Rotation.from_matrix(upd.R_ref_body @ R_true.T).magnitude() * RAD2DEG
+            self.att_err_deg = float(e)
+            self._err["n"] += 1
+            self._err["sum2"] += e * e
+            self._err["max"] = max(self._err["max"], e)
+        if b_true is not None:
+            self.bias_err_deg_h = (upd.gyro_bias_body_rad_s - b_true) * DEG_H_PER_RAD_S
+
+    def truth_at(self, t_ns: int):
+        return self.truth.at(t_ns)
+
+    def extras_of(self, upd: Update):
+        """The update's diagnostic rows (``fusion.output_extras.update_extras``), computed once for all sinks."""
+        if self._extras_for is not upd:
+            from fusion.output_extras import update_extras
+            R_true, b_true = self.truth_at(upd.t_ns)
+            self._extras = update_extras(upd, self.config.mag_sigma_T, R_true, b_true)
+            self._extras_for = upd
+        return self._extras
+
+    def _note(self, text: str) -> None:
+        for s in self.sinks:
+            note = getattr(s, "note", None)
+            if note is not None:
+                note(text)
+                return
+        print(text, flush=True)
+
+    def _tick(self, now: float) -> None:
+        if self.options.speed is not None:
+            nxt = self._next_stamp()
+            self.behind_s = max(now - self._due(nxt), 0.0) if nxt is not None else 0.0
+            self.max_behind_s = max(self.max_behind_s, self.behind_s)
+            if self.behind_s > BEHIND_WARN_S and not self._behind:
+                self._behind = True
+                self.behind_episodes += 1
+                self._note(f"live: {self.behind_s:.1f} s behind the requested {self.options.speed:g}x at stream "
+                           f"time {self.stream_s:.1f} s: processing is slower than real time; nothing is skipped, "
+                           f"late updates are counted")
+            elif self._behind and self.behind_s < BEHIND_CLEAR_S:
+                self._behind = False
+                self._note(f"live: back on schedule at stream time {self.stream_s:.1f} s")
+        for s in self.sinks:
+            s.on_tick(self)
+
+    def msgs_per_s(self, now: Optional[float] = None) -> float:
+        """Messages delivered over the last two seconds of wall time, per second."""
+        now = time.perf_counter() if now is None else now
+        while self._rate and self._rate[0][0] < now - 2.0:
+            self._rate.popleft()
+        return sum(n for _, n in self._rate) / min(max(now - self._wall0, 1e-3), 2.0)
+
+    def dropped(self) -> dict:
+        c = self.estimator.counts
+        out = {"out_of_order": c["gyro_out_of_order"] + c["mag_out_of_order"], "gyro_nan": c["gyro_nan_dropped"],
+               "mag_nan": c["mag_nan_skipped"],
+               "mag_outside_gyro_span": c["mag_outside_gyro_span"]}
+        out.update(self.reader_dropped)
+        if hasattr(self.source, "reader_dropped"):         # a streamed log counts as it reads
+            out.update(self.source.reader_dropped())
+        return out
+
+    def gated(self) -> dict:
+        """Magnetometer samples the disturbance gates kept out (received, not dropped)."""
+        c = self.estimator.counts
+        return {"gyro_gap_restarts": int(c.get("gyro_gap_restarts", 0)), "mag_in_gyro_gap": int(c.get("mag_in_gyro_gap", 0)),
+                "mag_gated": int(c.get("mag_gated", 0)),
+                "mag_innovation_gated": int(c.get("mag_innovation_gated", 0)),
+                "mag_magnitude_gate_reopened": int(c.get("mag_magnitude_gate_reopened", 0)),
+                "mag_gate_reopened": int(c.get("mag_gate_reopened", 0))}
+
+    def status(self) -> LiveStatus:
+        est = self.estimator
+        return LiveStatus(
+            source=self.source.description, estimator=self.options.estimator, frame=self.config.frame,
+            speed=self.options.speed, stream_s=self.stream_s, phase=self._phase,
+            align_sweep_deg=est.align_sweep_deg, align_target_deg=self.config.align_min_sweep_deg,
+            align_window_s=est.align_window_s, last=self.last,
+            latency_p50_ms=self.latency.percentile_s(50) * 1e3, latency_p99_ms=self.latency.percentile_s(99) * 1e3,
+            updates=self.updates, msgs_per_s=self.msgs_per_s(), behind_s=self.behind_s,
+            late_updates=self.late_updates, late_messages=self.late_messages,
+            dropped=sum(self.dropped().values()), att_err_deg=self.att_err_deg, bias_err_deg_h=self.bias_err_deg_h,
+            source_status=self.source.status_text() if hasattr(self.source, "status_text") else "")
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self) -> LiveSummary:
+        """Run until the source ends, ``duration_s`` of stream passed, or a stop request."""
+        opt = self.options
+        self._wall0 = time.perf_counter()
+        self._pf = _Prefetch(_with_reference(self.source.blocks(), self.source.position, self.config))
+        reason = None
+        try:
+            self._load_next_block()
+            if self._block is None:
+                reason = self.stop.reason or "end of the source"
+            else:
+                blk = self._block
+                stamps = [int(a[0]) for a in (blk.gyro_t_ns, blk.mag_t_ns) if len(a)]
+                self._t_first_ns = min(stamps) if stamps else blk.t_start_ns
+                self._horizon_ns = self._t_first_ns - 1
+                t_stop = None if opt.duration_s is None else self._t_first_ns + int(round(opt.duration_s * 1e9))
+                self._wall0 = time.perf_counter()
+                while True:
+                    if self.stop.is_set():
+                        reason = self.stop.reason
+                        break
+                    now = time.perf_counter()
+                    target = (self._horizon_ns + MAX_STEP_NS if opt.speed is None else self._stream_at(now))
+                    if t_stop is not None:
+                        target = min(target, t_stop)
+                    if target > self._horizon_ns:
+                        self._deliver(target, now)
+                        self._horizon_ns = target
+                    n_updates = self._handle(self.estimator.updates(stop=self.stop.is_set))
+                    if n_updates == 0 or opt.speed is None:     # the backlog after the alignment is gone
+                        self._catching_up = False
+                    now = time.perf_counter()
+                    self._tick(now)
+                    if self._exhausted:
+                        reason = "end of the log" if getattr(self.source, "is_log", False) else "end of the source"
+                        break
+                    if t_stop is not None and self._horizon_ns >= t_stop:
+                        reason = f"--duration {opt.duration_s:g} s"
+                        break
+                    if opt.speed is not None:
+                        nxt = self._next_stamp()
+                        wait = MAX_SLEEP_S if nxt is None else min(max(self._due(nxt) - now, 0.0), MAX_SLEEP_S)
+                        if wait > 0:
+                            self.stop.event.wait(wait)
+                if self._t_first_ns is not None:
+                    self._phase = "stopping"
+                    if self.stop.count < 2:
+                        self._handle(self.estimator.finish(stop=lambda: self.stop.count >= 2))
+                    self._tick(time.perf_counter())
+        finally:
+            self._pf.close()
+        return self._summary(reason or "stop requested")
+
+    def _summary(self, reason: str) -> LiveSummary:
+        al = self.estimator.alignment
+        truth = None
+        if self._err["n"]:
+            truth = {"n": self._err["n"], "att_last_deg": self.att_err_deg,
+                     "att_rms_deg": math.sqrt(self._err["sum2"] / self._err["n"]), "att_max_deg": self._err["max"],
+                     "bias_last_deg_h": None if self.bias_err_deg_h is None else [float(x) for x in self.bias_err_deg_h]}
+        return LiveSummary(
+            source=self.source.description, estimator=self.options.estimator, frame=self.config.frame,
+            speed=self.options.speed, stop_reason=reason, stream_s=self.stream_s,
+            wall_s=time.perf_counter() - self._wall0, keyframe_dt_s=self.config.keyframe_dt_s,
+            lag_s=self.config.lag_s if self.options.estimator == "fixed-lag" else None,
+            updates=self.updates, catch_up_updates=self.catch_up_updates, late_updates=self.late_updates,
+            late_messages=self.late_messages, late_messages_catch_up=self.late_messages_catch_up,
+            behind_episodes=self.behind_episodes, max_behind_s=self.max_behind_s, messages=self.messages,
+            dropped=self.dropped(), latency=self.latency.summary_ms(), solver_latency=self.solver_latency.summary_ms(),
+            align_ms=self.align_ms, alignment_method=None if al is None else al.method, final=self.last, truth=truth,
+            gated=self.gated())
+
+
+def open_source(log=None, options=None, *, serial=None, seed: int = 0, site=None, warn=None):
+    """(source, Setup, recorder class, extra sinks) of a live session: a board on a serial port
+    (``serial``, a ``fusion.live.serial.SerialOptions``), a log streamed from disk (``log``), else the
+    simulated orbit stream (``seed``); the configuration is ``options`` (``RunOptions``) resolved against
+    the source's first data (``fusion.estimators.setup.resolve``); ``warn`` gets each setup warning."""
+    options = options or RunOptions()
+    if serial is not None:              # fusion/live/serial.py
+        return open_serial_source(serial, options, site=site, warn=warn)
+    if log:
+        # streamed from disk in bounded memory (StreamReplay): a day-long log replays like a short one
+        stream, first, parts, probe = open_stream(log, site=site)
+        setup = resolve(probe, options)
+        source = StreamReplay(stream, setup.config.frame, first_part=first, parts=parts)
+    else:
+        source = OrbitStream(seed=seed, gyro_profile=options.gyro_profile or "mpu6050",
+                             mag_profile=options.mag_profile or "hmc5883l")
+        setup = resolve(source.position, options)
+    for w in setup.warnings if warn is not None else ():
+        warn(w)
+    return source, setup, Recorder, []
