@@ -6,6 +6,13 @@
     print(run.summary["accuracy_per_sample"])     # the same summary `fusion run --json` writes
     write_fused("flight.fused.mcap", run, copy_from="flight.mcap")
 
+and the live engine as an iterator of updates:
+
+    session = live("flight.mcap", "fixed-lag", lag_s=10)   # or live() for the simulated orbit stream
+    for upd in session:                           # fusion.live.Update, one per keyframe, as it is solved
+        print(upd.t_ns, upd.q_ref_body_wxyz, upd.gyro_bias_body_rad_s)
+    print(session.summary.format())               # what `fusion live` prints at the end
+
 ``estimate`` resolves the options with the log (``fusion.estimators.setup.resolve``: every model number and
 its source), runs the estimator, the attitude at every gyro sample, the summary, and for isam2 the MEKF
 check beside it, exactly as the CLI does: the CLI is a thin layer over these calls.
@@ -95,3 +102,40 @@ def write_fused(path, run: Run, *, copy_from=None) -> None:
         extras = run_extras(run.estimate, run.meas, run.setup.config, run.dense)
     _write(str(path), run.estimate, copy_from=None if copy_from is None else str(copy_from), dense=run.dense,
            extras=extras)
+
+
+@dataclass
+class LiveRun:
+    """A live session (``fusion.live.LiveSession``) as an iterator of ``fusion.live.Update``s; ``summary``
+    (a ``fusion.live.LiveSummary``) is set once the iteration has ended."""
+
+    session: object
+    setup: Setup
+
+    def __iter__(self):
+        return self.session.iter_updates()
+
+    @property
+    def summary(self):
+        return self.session.summary
+
+    def stop(self, reason: str = "stopped by the caller") -> None:
+        """Ask the session to stop (from another thread, or a sink): the data already in is still processed."""
+        self.session.stop.request(reason)
+
+
+def live(log=None, estimator: str = "fixed-lag", options: Optional[RunOptions] = None, *, speed=None,
+         duration_s=None, seed: int = 0, site=None, serial=None, sinks=(), **option_fields) -> LiveRun:
+    """The live engine of ``fusion live`` (``fusion.live``): a log streamed from disk (``log``), a board
+    on a serial port (``serial``: ``fusion.live.serial.SerialOptions``), else the simulated orbit stream
+    (``seed``), estimated incrementally by ``estimator`` (fixed-lag | isam2). ``speed`` x real time, None
+    (default) as fast as it goes; ``duration_s`` of stream at most; ``sinks`` get every update as in
+    ``fusion live`` (``fusion.live.Recorder(path, ...)``, a dashboard). ``option_fields`` are RunOptions
+    fields, applied over ``options``; the configuration is resolved as ``estimate`` does, against the
+    source's first data."""
+    from fusion.live import LiveOptions, LiveSession, open_source
+    options = replace(options or RunOptions(), **option_fields)
+    live_options = LiveOptions(speed=speed, duration_s=duration_s, estimator=estimator)
+    source, setup, _, source_sinks = open_source(log, options, serial=serial, seed=seed, site=site)
+    session = LiveSession(source, setup.config, live_options, list(sinks) + list(source_sinks))
+    return LiveRun(session, setup)

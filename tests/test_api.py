@@ -4,11 +4,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
-from fusion import RunOptions, estimate, read_log, write_fused
+from fusion import RunOptions, estimate, live, read_log, write_fused
 from fusion.cli import main as cli_main
 from fusion.simulate.scenarios import simulate
 from logs.reader import read_fused
@@ -51,3 +52,37 @@ def test_the_example_script_runs():
     assert r.returncode == 0, r.stderr[-2000:]
     assert "attitudes (one per gyro sample)" in r.stdout and "gyro_noise_density" in r.stdout
     assert "estimated from this log" in r.stdout
+
+
+def test_live_iterator_yields_what_fusion_live_records(tmp_path, capsys):
+    # the same log through `fusion live --speed max --record` and through the API's iterator: the same
+    # updates (keyframe times, attitudes, biases, covariances) bit for bit, since it is the same session
+    # loop; the summary is set at the end and counts every update the iterator yielded
+    log = tmp_path / "lab.mcap"
+    write_log(str(log), simulate("lab-turn", duration_s=60.0, seed=2))
+    rec = tmp_path / "live.mcap"
+    assert cli_main(["live", str(log), "--speed", "max", "--lag", "5", "--record", str(rec)]) == 0
+    capsys.readouterr()
+    session = live(log, "fixed-lag", lag_s=5.0)
+    assert session.summary is None                     # nothing has run yet: the iterator drives the session
+    ups = list(session)
+    want = read_fused(rec)
+    np.testing.assert_array_equal([u.t_ns for u in ups], want.t_ns)
+    np.testing.assert_array_equal([u.q_ref_body_wxyz for u in ups], want.q_ref_body_wxyz)
+    np.testing.assert_array_equal([u.gyro_bias_body_rad_s for u in ups], want.gyro_bias_body_rad_s)
+    np.testing.assert_array_equal([u.cov_att_ref_rad2 for u in ups], want.cov_att_rad2)
+    assert session.summary.updates == len(ups) and session.summary.stop_reason == "end of the log"
+    assert session.setup.config.lag_s == 5.0
+
+
+def test_live_iterator_left_early_stops_its_source():
+    # a caller that breaks out of the loop: the source's prefetch thread ends with the iterator (no
+    # thread left behind), and no summary claims a finished run
+    before = {t.name for t in threading.enumerate()}
+    session = live(None, "fixed-lag", duration_s=600.0)           # the simulated orbit stream
+    it = iter(session)
+    first = [next(it) for _ in range(3)]
+    assert [u.k for u in first] == [0, 1, 2]                    # keyframe 0 is the alignment prior
+    it.close()
+    assert "fusion-live-source" not in {t.name for t in threading.enumerate()} - before
+    assert session.summary is None

@@ -5,7 +5,7 @@ import math
 import threading
 import time
 from collections import deque
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
@@ -91,6 +91,7 @@ class LiveSession:
         self._warned = 0
         self._extras_for: Optional[Update] = None        # extras_of: the update the cached rows belong to
         self._extras = None
+        self.summary: Optional[LiveSummary] = None       # set when the loop ends
 
     # -- time ------------------------------------------------------------------------------------
     def _stream_at(self, wall_s: float) -> int:
@@ -158,10 +159,9 @@ class LiveSession:
             return
 
     # -- updates ---------------------------------------------------------------------------------
-    def _handle(self, updates) -> int:
-        n = 0
+    def _handle(self, updates) -> Iterator[Update]:
+        """Each update scored and handed to the sinks, then yielded."""
         for upd in updates:
-            n += 1
             now = time.perf_counter()
             self.updates += 1
             if upd.k == 0:
@@ -185,7 +185,7 @@ class LiveSession:
             self.last = upd
             for s in self.sinks:
                 s.on_update(upd, self)
-        return n
+            yield upd
 
     def _score(self, upd: Update) -> None:
         R_true, b_true = self.truth.at(upd.t_ns)
@@ -278,6 +278,13 @@ class LiveSession:
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> LiveSummary:
         """Run until the source ends, ``duration_s`` of stream passed, or a stop request."""
+        for _ in self.iter_updates():
+            pass
+        return self.summary
+
+    def iter_updates(self) -> Iterator[Update]:
+        """The loop of ``run`` as an iterator: each ``Update`` as the sinks get it; ``summary`` is set when
+        it ends. Leaving the loop early stops the source (no final summary, no flush of the smoother)."""
         opt = self.options
         self._wall0 = time.perf_counter()
         self._pf = _Prefetch(_with_reference(self.source.blocks(), self.source.position, self.config))
@@ -304,7 +311,10 @@ class LiveSession:
                     if target > self._horizon_ns:
                         self._deliver(target, now)
                         self._horizon_ns = target
-                    n_updates = self._handle(self.estimator.updates(stop=self.stop.is_set))
+                    n_updates = 0
+                    for upd in self._handle(self.estimator.updates(stop=self.stop.is_set)):
+                        n_updates += 1
+                        yield upd
                     if n_updates == 0 or opt.speed is None:     # the backlog after the alignment is gone
                         self._catching_up = False
                     now = time.perf_counter()
@@ -323,11 +333,11 @@ class LiveSession:
                 if self._t_first_ns is not None:
                     self._phase = "stopping"
                     if self.stop.count < 2:
-                        self._handle(self.estimator.finish(stop=lambda: self.stop.count >= 2))
+                        yield from self._handle(self.estimator.finish(stop=lambda: self.stop.count >= 2))
                     self._tick(time.perf_counter())
         finally:
             self._pf.close()
-        return self._summary(reason or "stop requested")
+        self.summary = self._summary(reason or "stop requested")
 
     def _summary(self, reason: str) -> LiveSummary:
         al = self.estimator.alignment
