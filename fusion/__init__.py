@@ -5,12 +5,12 @@ estimators, CLI). Data flows one way: Measurements -> Estimate (see README, Arch
 """
 __version__ = "0.1.0"
 
-__all__ = ["LiveRun", "Run", "RunOptions", "estimate", "live", "read_log", "write_fused"]
+__all__ = ["LiveRun", "Run", "RunOptions", "estimate", "live_updates", "read_log", "write_fused"]
 
 
 def __getattr__(name):
     """The library face (fusion/api.py), imported on first use so that `fusion --help` stays light."""
-    if name in ("LiveRun", "Run", "estimate", "live", "read_log", "write_fused"):
+    if name in ("LiveRun", "Run", "estimate", "live_updates", "read_log", "write_fused"):
         from fusion import api
         return getattr(api, name)
     if name == "RunOptions":

@@ -8,7 +8,7 @@
 
 and the live engine as an iterator of updates:
 
-    session = live("flight.mcap", "fixed-lag", lag_s=10)   # or live() for the simulated orbit stream
+    session = live_updates("flight.mcap", "fixed-lag", lag_s=10)   # live_updates(): the orbit stream
     for upd in session:                           # fusion.live.Update, one per keyframe, as it is solved
         print(upd.t_ns, upd.q_ref_body_wxyz, upd.gyro_bias_body_rad_s)
     print(session.summary.format())               # what `fusion live` prints at the end
@@ -124,7 +124,7 @@ class LiveRun:
         self.session.stop.request(reason)
 
 
-def live(log=None, estimator: str = "fixed-lag", options: Optional[RunOptions] = None, *, speed=None,
+def live_updates(log=None, estimator: str = "fixed-lag", options: Optional[RunOptions] = None, *, speed=None,
          duration_s=None, seed: int = 0, site=None, serial=None, sinks=(), **option_fields) -> LiveRun:
     """The live engine of ``fusion live`` (``fusion.live``): a log streamed from disk (``log``), a board
     on a serial port (``serial``: ``fusion.live.serial.SerialOptions``), else the simulated orbit stream

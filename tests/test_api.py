@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion import RunOptions, estimate, live, read_log, write_fused
+from fusion import RunOptions, estimate, live_updates, read_log, write_fused
 from fusion.cli import main as cli_main
 from fusion.simulate.scenarios import simulate
 from logs.reader import read_fused
@@ -63,7 +63,7 @@ def test_live_iterator_yields_what_fusion_live_records(tmp_path, capsys):
     rec = tmp_path / "live.mcap"
     assert cli_main(["live", str(log), "--speed", "max", "--lag", "5", "--record", str(rec)]) == 0
     capsys.readouterr()
-    session = live(log, "fixed-lag", lag_s=5.0)
+    session = live_updates(log, "fixed-lag", lag_s=5.0)
     assert session.summary is None                     # nothing has run yet: the iterator drives the session
     ups = list(session)
     want = read_fused(rec)
@@ -79,7 +79,7 @@ def test_live_iterator_left_early_stops_its_source():
     # a caller that breaks out of the loop: the source's prefetch thread ends with the iterator (no
     # thread left behind), and no summary claims a finished run
     before = {t.name for t in threading.enumerate()}
-    session = live(None, "fixed-lag", duration_s=600.0)           # the simulated orbit stream
+    session = live_updates(None, "fixed-lag", duration_s=600.0)           # the simulated orbit stream
     it = iter(session)
     first = [next(it) for _ in range(3)]
     assert [u.k for u in first] == [0, 1, 2]                    # keyframe 0 is the alignment prior

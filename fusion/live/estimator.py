@@ -1,4 +1,5 @@
-"""The live estimator: ``StreamProblem`` into ``fusion.estimators.isam2.IncrementalGraph``, one ``Update`` per keyframe."""
+"""The live estimator: ``StreamProblem`` into ``fusion.estimators.isam2.IncrementalGraph``, one ``Update``
+per keyframe."""
 from __future__ import annotations
 
 import time
