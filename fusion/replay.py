@@ -38,7 +38,7 @@ class StreamedRun:
 
     def as_dict(self) -> dict:
         from fusion.metrics import _jsonable
-        d = summary_dict(self.summary)
+        d = self.summary.as_dict()
         d["wall_time_s"] = self.wall_time_s
         d["reader_notes"] = {k: v for k, v in self.reader_notes.items() if k not in ("scenario",)}
         return _jsonable(d)
@@ -107,15 +107,3 @@ def _rss_mib() -> float:
             return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return float("nan")
-
-
-def summary_dict(summary) -> dict:
-    import dataclasses
-    d = {f.name: getattr(summary, f.name) for f in dataclasses.fields(summary)}
-    fin = d.pop("final")
-    if fin is not None:
-        d["final"] = {"t_ns": int(fin.t_ns), "q_ref_body_wxyz": fin.q_ref_body_wxyz,
-                      "gyro_bias_body_rad_s": fin.gyro_bias_body_rad_s, "cov_att_ref_rad2": fin.cov_att_ref_rad2,
-                      "cov_bias_rad2_s2": fin.cov_bias_rad2_s2}
-    return d
-

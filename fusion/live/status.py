@@ -1,6 +1,7 @@
 """What a live session reports: options, the dashboard snapshot, the end-of-run summary, latency percentiles."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -98,7 +99,7 @@ class LiveStatus:
 
 @dataclass
 class LiveSummary:
-    """The end-of-run report (``format()`` for the terminal)."""
+    """The end-of-run report (``format()`` for the terminal, ``as_dict()`` for JSON)."""
 
     source: str
     estimator: str
@@ -127,6 +128,16 @@ class LiveSummary:
     record: Optional[str] = None
     record_epochs: int = 0
     gated: Optional[dict] = None   # magnetometer samples gated: mag_gated (magnitude), mag_innovation_gated, ...
+
+    def as_dict(self) -> dict:
+        """The fields as a dict, the final update as its state (time, attitude, bias, covariances)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        fin = d.pop("final")
+        if fin is not None:
+            d["final"] = {"t_ns": int(fin.t_ns), "q_ref_body_wxyz": fin.q_ref_body_wxyz,
+                          "gyro_bias_body_rad_s": fin.gyro_bias_body_rad_s, "cov_att_ref_rad2": fin.cov_att_ref_rad2,
+                          "cov_bias_rad2_s2": fin.cov_bias_rad2_s2}
+        return d
 
     def format(self) -> str:
         rows = [("source", self.source),
