@@ -185,3 +185,41 @@ def test_characterize_noise_file_feeds_simulate_and_run(tmp_path, capsys):
     rc, out, err = _run(capsys, "run", str(sim2), "--noise", str(noise), "--no-check", "-o", str(tmp_path / "f.mcap"),
                         "--json", str(js))
     assert rc == 0, err
+
+
+def test_every_estimation_flag_reaches_run_options():
+    # the one place flags become RunOptions (fusion.cli.options.run_options): each flag of `run` and of
+    # `live` lands in its field; a flag that is parsed but dropped would run another filter than asked
+    from fusion.cli import build_parser
+    from fusion.cli.options import run_options
+    from fusion.estimators.setup import RunOptions
+    args = build_parser().parse_args([
+        "run", "x.mcap", "--frame", "enu", "--gyro", "bmi160", "--mag", "ak09911", "--noise", "n.yaml",
+        "--noise-from-log", "--keyframe-dt", "0.5", "--lag", "7", "--keyframe-max-angle", "3", "--mag-model", "yaw",
+        "--hard-iron", "--declination", "2.5", "--no-gravity", "--field-model", "local"])
+    assert run_options(args) == RunOptions(
+        frame="enu", gyro_profile="bmi160", mag_profile="ak09911", noise_file="n.yaml", noise_from_log=True,
+        keyframe_dt_s=0.5, keyframe_max_angle_deg=3.0, lag_s=7.0, mag_model="yaw", hard_iron=True,
+        declination_deg=2.5, gravity=False, field_model="local")
+    assert run_options(build_parser().parse_args(["run", "x.mcap"])) == RunOptions()   # nothing said
+    live = build_parser().parse_args(["live", "x.mcap", "--frame", "ned", "--gyro", "bmi160", "--mag", "ak09911",
+                                      "--lag", "4", "--keyframe-dt", "0.1"])
+    assert run_options(live) == RunOptions(frame="ned", gyro_profile="bmi160", mag_profile="ak09911", lag_s=4.0,
+                                           keyframe_dt_s=0.1)
+
+
+def test_nothing_below_the_cli_imports_it_or_argparse():
+    # argparse and fusion.cli are the command line's alone: a module below it takes RunOptions and small
+    # option dataclasses (the entry point fusion/__main__.py is the one importer outside fusion/cli/)
+    import ast
+    offenders = []
+    for path in sorted((ROOT / "fusion").rglob("*.py")) + sorted((ROOT / "logs").rglob("*.py")) \
+            + sorted((ROOT / "factors").rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith("fusion/cli/") or rel == "fusion/__main__.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{rel}: {n}" for n in names if n == "argparse" or n == "fusion.cli" or n.startswith("fusion.cli.")]
+    assert not offenders, offenders
