@@ -357,7 +357,7 @@ def simulate_basilisk(duration_s: float = 2700.0, seed: int = 1, *, field_model:
 
 def write_basilisk_log(path, run: BasiliskRun, noise_path=None) -> None:
     """The log through the project's writer (``logs.writer.write_log``); the noise file beside it."""
-    from fusion.noise_file import write_noise_model
+    from logs.noise_yaml import write_noise_model
     from logs.writer import write_log
     write_log(path, run.meas, metadata=run.metadata)
     if noise_path:

@@ -31,21 +31,20 @@ The reference magnitude: the IGRF magnitude along the log (site, GNSS track or o
 the median measured magnitude (``reference`` = 'median'): shape and offset are still fitted, only the scale
 is arbitrary. Indoors (a building's field differs from the IGRF by several uT) the fitted scale absorbs the
 difference; directions, which the attitude needs, are unaffected.
+
+The calibration file (JSON: ``fusion calibrate-mag -o``, ``--mag-calibration``) is ``logs.calibration_json``.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 
 from fusion.errors import ConfigError
 from fusion.types import Measurements
+from logs.calibration_json import calibration_fields, read_calibration_fields
 
-FORMAT = "fusion-mag-calibration/1"
 MIN_COVERAGE_FULL = 0.05        # ~ the field swept over +-25 deg about every axis
 MIN_COVERAGE_HARD = 0.005
 MODELS = ("auto", "full", "hard-iron")
@@ -97,14 +96,6 @@ class MagCalibration:
     coverage: float
     samples: int
     source: str = ""
-
-    def as_dict(self) -> dict:
-        return {"format": FORMAT, "model": self.model, "reference": self.reference,
-                "hard_iron_T": [float(v) for v in self.hard_iron_T],
-                "soft_iron_inv": [[float(v) for v in row] for row in self.soft_iron_inv],
-                "residual_before_T": self.residual_before_T, "residual_after_T": self.residual_after_T,
-                "coverage": self.coverage, "samples": self.samples, "source": self.source,
-                "equation": "b_cal = soft_iron_inv @ (b_meas - hard_iron_T)"}
 
 
 def reference_magnitude_T(meas: Measurements, t_ns: np.ndarray) -> tuple[np.ndarray, str]:
@@ -189,44 +180,13 @@ def apply_mag_calibration(meas: Measurements, cal) -> Measurements:
 
 
 def calibration_from_dict(d: dict, path: str = "calibration") -> MagCalibration:
-    try:
-        if d.get("format") != FORMAT:
-            raise ConfigError(f"{path}: expected format {FORMAT!r}, got {d.get('format')!r}")
-        h = np.asarray(d["hard_iron_T"], dtype=float)
-        A = np.asarray(d["soft_iron_inv"], dtype=float)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ConfigError(f"{path}: expected keys 'hard_iron_T' (3 numbers) and 'soft_iron_inv' (3x3), got "
-                          f"{exc.__class__.__name__}: {exc}") from None
-    if h.shape != (3,) or A.shape != (3, 3) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(A))):
-        raise ConfigError(f"{path}: expected hard_iron_T shape (3,) and soft_iron_inv (3, 3), finite, got "
-                          f"{h.shape} and {A.shape}")
-    if abs(np.linalg.det(A)) < 1e-12:
-        raise ConfigError(f"{path}: soft_iron_inv must be invertible, got det {np.linalg.det(A):.3g}")
-    if np.any(np.abs(h) > 1e-2):
-        raise ConfigError(f"{path}: hard_iron_T: expected tesla (|h| < 0.01 T), got {h.tolist()}")
-    return MagCalibration(hard_iron_T=h, soft_iron_inv=A, model=str(d.get("model", "full")),
-                          reference=str(d.get("reference", "")), residual_before_T=float(d.get("residual_before_T", "nan")),
-                          residual_after_T=float(d.get("residual_after_T", "nan")), coverage=float(d.get("coverage", "nan")),
-                          samples=int(d.get("samples", 0)), source=str(d.get("source", "")))
+    """A calibration file's JSON object (validated by ``logs.calibration_json``) as a ``MagCalibration``."""
+    return MagCalibration(**calibration_fields(d, path))
 
 
 def load_mag_calibration(path) -> MagCalibration:
-    name = os.fspath(path)
-    if not os.path.exists(name):
-        raise ConfigError(f"--mag-calibration {name}: expected a calibration JSON file, got no such file")
-    try:
-        d = json.loads(Path(name).read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"--mag-calibration {name}: expected JSON, got {exc}") from None
-    if not isinstance(d, dict):
-        raise ConfigError(f"--mag-calibration {name}: expected a JSON object, got {type(d).__name__}")
-    return calibration_from_dict(d, name)
-
-
-def save_mag_calibration(path, cal: MagCalibration) -> None:
-    """Atomic (fusion.atomic): a temp file in the target folder, fsynced, then os.replace."""
-    from fusion.atomic import atomic_write_text
-    atomic_write_text(path, json.dumps(cal.as_dict(), indent=2) + "\n", "-o")
+    """The calibration file at ``path`` (``logs.calibration_json``: format and checks) as a ``MagCalibration``."""
+    return MagCalibration(**read_calibration_fields(path))
 
 
 # ----------------------------------------------------------------------------- noise from the log itself

@@ -312,7 +312,7 @@ def _print_aggregate(agg: dict) -> None:
 
 def cmd_characterize(args) -> int:
     from fusion.characterize import characterize, format_characterization
-    from fusion.noise_file import write_noise_file
+    from logs.noise_yaml import write_noise_file
     from logs.reader import read_log
     meas = read_log(args.log, imu_topic=args.imu_topic, mag_topic=args.mag_topic)
     channels = ("gyro", "mag") if args.channel == "both" else (args.channel,)

@@ -221,7 +221,8 @@ def build_report(fused_path: str, config, *, scan=None, meas=None) -> str:
     ``scan`` / ``meas``: the file's ``scan_mcap`` / ``read_log`` when the caller has them: the file is
     walked once)."""
     from fusion.metrics import summary
-    from logs.reader import read_fused, read_log, scan_mcap
+    from logs.mcap_walk import scan_mcap
+    from logs.reader import read_fused, read_log
     scan = scan_mcap(fused_path) if scan is None else scan
     est = at_epochs(read_fused(fused_path, scan=scan))
     meas = read_log(fused_path, scan=scan) if meas is None else meas
@@ -292,7 +293,8 @@ def cmd_report(args) -> int:
         raise ConfigError(f"-o {out}: expected an output other than the input, got the input itself")
     if not out.parent.exists():
         raise ConfigError(f"-o {out}: expected an existing output folder, got none at {out.parent}")
-    from logs.reader import read_log, scan_mcap
+    from logs.mcap_walk import scan_mcap
+    from logs.reader import read_log
     scan = scan_mcap(str(src))                     # walked once: the estimate, the input copy, the metadata
     meas = read_log(str(src), scan=scan)
     print(f"report: {write_report(str(src), str(out), report_config(meas, args), scan=scan, meas=meas)}")

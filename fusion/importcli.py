@@ -83,7 +83,8 @@ def cmd_import_android(args) -> int:
 
 
 def cmd_calibrate_mag(args) -> int:
-    from fusion.calibrate import fit_mag_calibration, save_mag_calibration
+    from fusion.calibrate import fit_mag_calibration
+    from logs.calibration_json import save_mag_calibration
     from logs.reader import read_log
     meas = read_log(args.log, imu_topic=args.imu_topic, mag_topic=args.mag_topic, site=_site(args))
     cal = fit_mag_calibration(meas, model=args.model)

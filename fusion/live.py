@@ -8,7 +8,7 @@ Sources
 -------
 - With a log: its messages are replayed in stamp order at ``--speed`` times real time (default 1;
   ``max`` = as fast as the estimator goes). The log is streamed from disk part by part
-  (``logs.reader.LogStream`` through ``fusion.replay.StreamReplay``: bounded memory whatever its
+  (``logs.stream.LogStream`` through ``fusion.replay.StreamReplay``: bounded memory whatever its
   length); the estimator sees it one message at a time.
 - Without one: the simulator's ``orbit`` scenario (``--seed``) runs as a live sensor stream until
   stopped, produced in blocks of ``BLOCK_S`` = 60 s with the rigid-body state, the gyro bias random

@@ -1,4 +1,4 @@
-"""A log replayed from disk in bounded memory: ``logs.reader.LogStream``'s parts cut into the live
+"""A log replayed from disk in bounded memory: ``logs.stream.LogStream``'s parts cut into the live
 engine's blocks (``StreamReplay``), and ``fusion run --stream``, the fixed-lag smoother over such a
 replay at full speed with the estimates written as they come (``run_streamed``).
 
@@ -26,7 +26,7 @@ BLOCK_S = 60.0
 
 
 class StreamReplay:
-    """``fusion.live.LogReplay``'s blocks from a ``logs.reader.LogStream`` (never the whole log)."""
+    """``fusion.live.LogReplay``'s blocks from a ``logs.stream.LogStream`` (never the whole log)."""
 
     is_log = True
 
@@ -162,7 +162,7 @@ class StreamingRecorder:
 def open_stream(args):
     """(LogStream, its first part, the rest of the parts, a probe Measurements for the configuration)."""
     from fusion.cli import _parse_site
-    from logs.reader import LogStream
+    from logs.stream import LogStream
     site = _parse_site(args.site) if getattr(args, "site", None) else None
     stream = LogStream(args.log, imu_topic=getattr(args, "imu_topic", None), mag_topic=getattr(args, "mag_topic", None),
                        site=site)

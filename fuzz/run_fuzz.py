@@ -147,15 +147,21 @@ def run_atheris(args, camp: Campaign) -> int:
             os._exit(rc)
 
     t0 = time.perf_counter()
-    import logs.info
-    import logs.reader
-    import logs.schemas
-    for module in (logs.reader, logs.schemas, logs.info):     # coverage feedback from the reader only
-        atheris.instrument_func  # noqa: B018 - fail early on an atheris without the API
+    import importlib
+    modules = [importlib.import_module(f"logs.{m}") for m in
+               ("mcap_scan", "mcap_walk", "topics", "checks", "reader", "payloads", "cdr", "schemas", "info")]
+    atheris.instrument_func  # noqa: B018 - fail early on an atheris without the API
+    instrumented = {}                                         # coverage feedback from the reader only
+    for module in modules:
         for name in dir(module):
             fn = getattr(module, name)
             if callable(fn) and getattr(fn, "__module__", None) == module.__name__ and hasattr(fn, "__code__"):
-                setattr(module, name, atheris.instrument_func(fn))
+                instrumented[id(fn)] = atheris.instrument_func(fn)
+    for module in modules:                                    # the defining module and every importer of it
+        for name in dir(module):
+            new_fn = instrumented.get(id(getattr(module, name)))
+            if new_fn is not None:
+                setattr(module, name, new_fn)
     atheris.Setup([sys.argv[0], f"-runs={args.cases + 10}", "-max_len=256", "-len_control=0"], one_input)
     atheris.Fuzz()
     return camp.report(t0)

@@ -34,6 +34,16 @@ Everywhere: ``header.stamp`` = the sample time; MCAP log_time = publish_time = t
 quaternions are x, y, z, w, our arrays ``*_wxyz`` (converted in reader/writer only); times are int64
 ns since the Unix epoch. Every failure is a ``fusion.errors.LogError`` (``LogUnitsError`` for a
 wrong unit) with one line: the file, what was expected, what arrived.
+
+Modules, one concept each. Reading: ``mcap_walk`` (the one pass over the file: framing, damage,
+resource bounds) fills an ``mcap_scan.McapScan``; ``topics`` finds which topic is which sensor and
+decodes it; ``checks`` orders the stamps and checks the values (saturation, the units gate);
+``reader`` puts the log together (``read_log``, ``read_fused``), ``stream`` does the same part by part
+(``LogStream``). The messages: ``schemas`` (ROS 2 types, topic names, definitions), ``cdr`` (the codec),
+``payloads`` (message bytes in blocks). Writing: ``writer`` (our topics) on ``mcap_file`` (the MCAP
+records, in bulk), atomically through ``fusion.atomic``. Also ``info`` (``fusion info``), the other
+file formats ``noise_yaml`` (noise files) and ``calibration_json`` (magnetometer calibrations), and
+``importers/`` (other recorders' formats -> the contract).
 """
 from .info import format_info, log_info
 from .reader import read_fused, read_log

@@ -1,7 +1,7 @@
 """``log_info``: what is in an MCAP log (topics, rates, gaps, NaNs, metadata) and whether its units
 look right; ``format_info``: the same as a plain-text table.
 
-Units checks (warnings here; ``read_log`` raises only for the wider gate in ``logs.reader``):
+Units checks (warnings here; ``read_log`` raises only for the wider gate in ``logs.checks``):
 
 - magnetometer: the median |B| over complete rows, read as tesla, should be 15-70 uT (the
   geomagnetic field). Otherwise a warning names the likely unit (``guess_mag_unit``: gauss ~0.15-0.7,
@@ -24,8 +24,13 @@ import numpy as np
 from fusion.errors import LogError
 
 from . import schemas as S
-from .reader import (GAP_FACTOR, GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, damage_warning, find_role_topic,
-                     guess_mag_unit, gyro_p99_rad_s, mag_median_T, scan_mcap, valid_rows)
+from .cdr import FAST_SCHEMAS, decode
+from .checks import (GAP_FACTOR, GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, guess_mag_unit, gyro_p99_rad_s,
+                     mag_median_T, valid_rows)
+from .mcap_scan import damage_warning
+from .mcap_walk import scan_mcap
+from .payloads import Payloads
+from .topics import find_role_topic
 
 STATIC_DEG_S_MEAN_RAD_S = 0.1
 STATIC_DEG_S_SPREAD_RATIO = 0.1
@@ -128,14 +133,14 @@ def log_info(path) -> dict:
                  "message_encoding": ", ".join(sorted({cd.channel.message_encoding for cd in cds})),
                  "count": int(log_times.size), "stamp_source": "log_time"}
         stamps = log_times
-        if (schema_name in S.FAST_SCHEMAS and log_times.size
+        if (schema_name in FAST_SCHEMAS and log_times.size
                 and all(cd.channel.message_encoding == S.MESSAGE_ENCODING for cd in cds)):
-            payloads = S.Payloads()
+            payloads = Payloads()
             for cd in cds:
                 for block in cd.payloads.blocks():
                     payloads.add_block(*block)
             try:
-                d = S.decode(schema_name, payloads)
+                d = decode(schema_name, payloads)
             except ValueError as exc:
                 detail = (str(exc).splitlines() or [""])[0][:300]
                 warnings.append(f"topic {topic!r}: cannot decode as {schema_name} ({detail}); timing from log_time")

@@ -1,15 +1,5 @@
-"""``Measurements`` / ``Estimate`` -> MCAP (ROS 2, CDR), atomically and deterministically.
-
-Atomic: the file is written to ``<target folder>/.<name>.<random>.partial`` (created by
-``tempfile.NamedTemporaryFile(dir=target_dir, delete=False, suffix='.partial')``), flushed, fsynced
-and then ``os.replace``d onto the target, so a reader sees the old file or the new one, never half
-of one. On any exception the temp file is removed and an existing target is left untouched.
-
-Deterministic: the same input gives the same bytes. Nothing depends on the clock (MCAP
-log_time = publish_time = header.stamp), the header's library string is fixed (``LIBRARY``),
-metadata records are written in a fixed order, and zstd chunk compression is deterministic for a
-given zstandard version. Messages of all topics are interleaved in log-time order (ties: in the
-order the topics are listed below, then in sample order).
+"""``Measurements`` / ``Estimate`` -> MCAP (ROS 2, CDR), atomically (``fusion.atomic``) and
+deterministically (``logs.mcap_file``).
 
 Topics written by ``write_log`` (frame_id ``body`` for sensor messages):
 ``/imu`` Imu (orientation unknown: ``orientation_covariance[0] = -1``; ``linear_acceleration`` when
@@ -23,35 +13,24 @@ Topics written by ``write_fused`` (see ``logs/__init__``): ``/fusion/imu``, ``/f
 ``/fusion/gyro_bias_sigma``, ``/fusion/attitude_sigma_ref``, ``/tf`` (reference -> ``body``), and from a
 ``FusedExtras``: ``/fusion/mag_residual``, ``/fusion/attitude_error``, ``/tf`` reference -> ``body_truth``
 (and ``/truth/gyro_bias`` when no input log is copied); a metadata record ``fusion`` (``estimator``,
-``frame``, ``has_omega``). ``fused_messages`` gives the same messages one by one, for the live stream.
 """
 from __future__ import annotations
 
 import os
-import struct
 import tempfile
-import zlib
-from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-import zstandard
-from mcap.data_stream import RecordBuilder
-from mcap.opcode import Opcode
-from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
-                          Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
-import fusion
+from fusion.atomic import atomic_output
 from fusion.errors import ConfigError, LogError
 from fusion.types import REFERENCE_FRAMES, Estimate, FusedExtras, Measurements
 
 from . import schemas as S
-from .reader import MCAP_MAGIC, MESSAGE_HEAD, scan_mcap
+from .cdr import encode
+from .mcap_file import McapFile, Series
+from .mcap_walk import scan_mcap
 
-LIBRARY = f"satfusion-logs/{fusion.__version__}"
-CHUNK_SIZE_BYTES = 1024 * 1024
-_NEW_FILE_MODE = 0o644
 # Input topics not copied by write_fused(copy_from=...): the new estimate replaces them.
 FUSED_TOPICS = (S.TOPIC_FUSED_IMU, S.TOPIC_FUSED_BIAS, S.TOPIC_FUSED_BIAS_SIGMA, S.TOPIC_FUSED_ATT_SIGMA,
                 S.TOPIC_FUSED_MAG_RESIDUAL, S.TOPIC_FUSED_ATT_ERROR)
@@ -61,319 +40,6 @@ FUSED_SCHEMAS = {S.TOPIC_TF: S.TF_MESSAGE, S.TOPIC_FUSED_IMU: S.IMU, S.TOPIC_FUS
                  S.TOPIC_FUSED_MAG_RESIDUAL: S.MAG_RESIDUAL, S.TOPIC_FUSED_ATT_ERROR: S.ATTITUDE_ERROR,
                  S.TOPIC_TRUTH_BIAS: S.VECTOR3_STAMPED}
 TRUTH_ONLY_TOPICS = (S.TOPIC_FUSED_ATT_ERROR, S.TOPIC_TRUTH_BIAS)    # written only when the input has truth
-
-
-# ---------------------------------------------------------------------------------------------
-# Atomic output
-
-@contextmanager
-def atomic_output(path):
-    """Yield a binary file object in the target's folder; on success it replaces ``path``."""
-    name = os.fspath(path)
-    target = os.path.abspath(name)
-    folder = os.path.dirname(target)
-    if not os.path.isdir(folder):
-        raise LogError(f"{name}: expected an existing output folder, got no folder {folder!r}")
-    if os.path.isdir(target):
-        raise LogError(f"{name}: expected an output file path, got a directory")
-    mode = (os.stat(target).st_mode & 0o777) if os.path.exists(target) else _NEW_FILE_MODE
-    tmp = tempfile.NamedTemporaryFile(dir=folder, delete=False, suffix=".partial",
-                                      prefix="." + os.path.basename(target) + ".")
-    try:
-        yield tmp.file
-        tmp.flush()
-        os.fsync(tmp.fileno())
-        tmp.close()
-        os.chmod(tmp.name, mode)
-        os.replace(tmp.name, target)
-    except BaseException:
-        tmp.close()
-        try:
-            os.unlink(tmp.name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_folder(folder)
-
-
-def _fsync_folder(folder: str) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-# ---------------------------------------------------------------------------------------------
-# The MCAP file
-#
-# mcap's Writer costs ~7 us per message in Python (Message.write, ChunkBuilder, MessageIndex); a
-# one-hour log has ~540,000 messages. So Message and MessageIndex records, the only per-message
-# ones, are packed here with numpy, in bulk; every other record (Header, Schema, Channel, Chunk,
-# Metadata, Attachment, DataEnd, Statistics, ChunkIndex, MetadataIndex, AttachmentIndex,
-# SummaryOffset, Footer) is serialised by mcap's own record classes. Layout: magic, Header, the
-# Schema and Channel records, zstd chunks (each followed by its MessageIndex records), attachments,
-# metadata, DataEnd, then the summary (schemas, channels, statistics, chunk / attachment /
-# metadata indexes, summary offsets), Footer, magic: the same summary mcap's Writer produces.
-# A chunk's records are assembled in one numpy buffer (heads and payload rows copied in through
-# strided views); our topics are CDR-encoded a chunk at a time (``logs.schemas.EncodedTopic``) and a
-# copied input keeps the payload blocks its scan made, so no Python object exists per message and a
-# topic's payload bytes never exist all at once.
-
-_INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
-
-
-def _record_bytes(record) -> bytes:
-    builder = RecordBuilder()
-    record.write(builder)
-    return builder.end()
-
-
-@dataclass
-class _Series:
-    channel_id: int
-    log_time_ns: np.ndarray        # (n,) int64
-    payloads: object               # n payloads: S.Payloads (bytes in blocks) or S.EncodedTopic (encoded per chunk)
-    publish_time_ns: Optional[np.ndarray] = None
-    sequence: Optional[np.ndarray] = None
-
-
-class _McapFile:
-    """Collects schemas, channels, messages, metadata and attachments; ``finish`` writes the file."""
-
-    def __init__(self, stream, profile: str = S.PROFILE):
-        self.stream = stream
-        self.profile = profile
-        self.schemas: list[Schema] = []
-        self.channels: list[Channel] = []
-        self.series: list[_Series] = []
-        self.metadata: list[tuple[str, dict]] = []
-        self.attachments: list[Attachment] = []
-        self._schema_ids: dict[str, int] = {}
-        self._channel_ids: dict[tuple, int] = {}
-        self._pos = 0
-        self._begun = False
-        self._chunk_indexes: list = []
-        self._counts: dict = {}
-        self._t_min: Optional[int] = None
-        self._t_max: Optional[int] = None
-        self._n_messages = 0
-
-    # -- registration -------------------------------------------------------------------------
-    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        self.schemas.append(Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data))
-        if self._begun:
-            self._write(_record_bytes(self.schemas[-1]))
-        return len(self.schemas)
-
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
-        self.channels.append(Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
-                                     schema_id=schema_id, metadata=dict(metadata or {})))
-        if self._begun:                   # streaming: a channel first seen after the start goes out now
-            self._write(_record_bytes(self.channels[-1]))
-        return len(self.channels)
-
-    def our_schema(self, schema_name: str) -> int:
-        if schema_name not in self._schema_ids:
-            self._schema_ids[schema_name] = self.register_schema(
-                schema_name, S.SCHEMA_ENCODING, S.MSGDEF_TEXT[schema_name].encode())
-        return self._schema_ids[schema_name]
-
-    def topic(self, topic: str, schema_name: str, stamp_ns: np.ndarray, frame_id: str, **fields) -> None:
-        """Encode one topic's messages (log_time = publish_time = stamp, sequence = index)."""
-        stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
-        try:
-            payloads = S.EncodedTopic(schema_name, stamp_ns, frame_id, **fields)
-        except ValueError as exc:
-            raise ConfigError(f"topic {topic!r}: {exc}") from None
-        key = (topic, schema_name)
-        if key not in self._channel_ids:          # the same topic again (a streamed flush): same channel
-            self._channel_ids[key] = self.register_channel(topic, S.MESSAGE_ENCODING, self.our_schema(schema_name))
-        channel_id = self._channel_ids[key]
-        seq = np.arange(len(payloads)) + self._counts.get(channel_id, 0) \
-            + sum(len(x.log_time_ns) for x in self.series if x.channel_id == channel_id)
-        self.series.append(_Series(channel_id, stamp_ns, payloads, sequence=seq))
-
-    def add_metadata(self, name: str, values: dict) -> None:
-        self.metadata.append((name, dict(values)))
-
-    # -- writing ------------------------------------------------------------------------------
-    def _write(self, data: bytes) -> int:
-        start = self._pos
-        self.stream.write(data)
-        self._pos += len(data)
-        return start
-
-    def begin(self) -> None:
-        """Magic, Header, and the Schema and Channel records registered so far (once)."""
-        if self._begun:
-            return
-        self._write(MCAP_MAGIC)
-        self._write(_record_bytes(Header(profile=self.profile, library=LIBRARY)))
-        for record in self.schemas + self.channels:
-            self._write(_record_bytes(record))
-        self._begun = True
-
-    def flush(self) -> None:
-        """Write the messages collected so far as chunks and forget them (streamed output: memory
-        stays bounded by what is collected between two flushes)."""
-        self.begin()
-        chunk_indexes, counts, t_min, t_max, n = self._write_chunks()
-        self.series = []
-        self._chunk_indexes += chunk_indexes
-        for cid, c in counts.items():
-            self._counts[cid] = self._counts.get(cid, 0) + c
-        if n:
-            self._t_min = t_min if self._t_min is None else min(self._t_min, t_min)
-            self._t_max = t_max if self._t_max is None else max(self._t_max, t_max)
-            self._n_messages += n
-
-    def finish(self) -> None:
-        self.flush()
-        chunk_indexes, counts, n_messages = self._chunk_indexes, self._counts, self._n_messages
-        t_min, t_max = (self._t_min or 0), (self._t_max or 0)
-        attachment_indexes = []
-        for att in self.attachments:
-            data = _record_bytes(att)
-            offset = self._write(data)
-            attachment_indexes.append(AttachmentIndex(offset=offset, length=len(data), log_time=att.log_time,
-                                                      create_time=att.create_time, data_size=len(att.data),
-                                                      name=att.name, media_type=att.media_type))
-        metadata_indexes = []
-        for name, values in self.metadata:
-            data = _record_bytes(Metadata(name=name, metadata=values))
-            metadata_indexes.append(MetadataIndex(offset=self._write(data), length=len(data), name=name))
-        self._write(_record_bytes(DataEnd(data_section_crc=0)))
-
-        summary_start = self._pos
-        statistics = Statistics(message_count=n_messages, schema_count=len(self.schemas),
-                                channel_count=len(self.channels), attachment_count=len(self.attachments),
-                                metadata_count=len(self.metadata), chunk_count=len(chunk_indexes),
-                                message_start_time=t_min, message_end_time=t_max,
-                                channel_message_counts=counts)
-        groups = ((Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.channels), (Opcode.STATISTICS, [statistics]),
-                  (Opcode.CHUNK_INDEX, chunk_indexes), (Opcode.ATTACHMENT_INDEX, attachment_indexes),
-                  (Opcode.METADATA_INDEX, metadata_indexes))
-        summary = bytearray()
-        offsets = []
-        for opcode, records in groups:
-            group = b"".join(_record_bytes(r) for r in records)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + len(summary),
-                                         group_length=len(group)))
-            summary += group
-        summary_offset_start = summary_start + len(summary)
-        for offset in offsets:
-            summary += _record_bytes(offset)
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
-        self._write(bytes(summary))
-        self._write(_record_bytes(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
-                                         summary_crc=crc)))
-        self._write(MCAP_MAGIC)
-
-    def _write_chunks(self):
-        """Messages of all series in log-time order (ties: series order, then sample order).
-
-        Each chunk's records are assembled in one uint8 buffer: its 31-byte message heads, then each
-        series' payloads in it (encoded for that chunk, or copied from the input's payload blocks),
-        row by row through strided views (``logs.schemas.scatter_rows``): no Python object per
-        message, and no payload bytes of a whole encoded topic at once."""
-        series = [s for s in self.series if len(s.log_time_ns)]
-        if not series:
-            return [], {}, 0, 0, 0
-        for s in series:
-            if len(s.payloads) != len(s.log_time_ns):
-                raise ValueError(f"channel {s.channel_id}: {len(s.payloads)} payloads for {len(s.log_time_ns)} times")
-        n_per = np.array([len(s.log_time_ns) for s in series], dtype=np.int64)
-        first_row = np.concatenate([[0], np.cumsum(n_per)[:-1]])
-        t = np.concatenate([s.log_time_ns for s in series])
-        if t.min() < 0:
-            raise ConfigError(f"MCAP log_time: expected ns since the epoch >= 0, got {int(t.min())}")
-        order = np.argsort(t, kind="stable")
-        n = len(t)
-        t_sorted = t[order]
-        del t
-        series_of = np.repeat(np.arange(len(series), dtype=np.int32), n_per)[order]
-        sizes = np.concatenate([np.full(len(s.payloads), s.payloads.size, dtype=np.int64)
-                                if isinstance(s.payloads, S.EncodedTopic) else s.payloads.sizes()
-                                for s in series])[order]
-        end_in_stream = np.cumsum(MESSAGE_HEAD.itemsize + sizes)
-        channel_ids = np.array([s.channel_id for s in series], dtype=np.int64)
-        # input payload blocks: each row's block (numbered over all series) and offset in it
-        buffers: list = []
-        block_of_row, offset_of_row = {}, {}
-        for j, s in enumerate(series):
-            if isinstance(s.payloads, S.Payloads):
-                blocks = s.payloads.blocks()
-                block_of_row[j] = np.concatenate([np.full(len(b[2]), len(buffers) + k, dtype=np.int64)
-                                                  for k, b in enumerate(blocks)])
-                offset_of_row[j] = np.concatenate([b[1] for b in blocks])
-                buffers += [b[0] for b in blocks]
-        w = MESSAGE_HEAD.itemsize
-        chunk_indexes = []
-        i0 = 0
-        while i0 < n:
-            start0 = int(end_in_stream[i0 - 1]) if i0 else 0
-            i1 = int(np.searchsorted(end_in_stream, start0 + CHUNK_SIZE_BYTES, side="right"))
-            i1 = max(i1, i0 + 1)
-            size = sizes[i0:i1]
-            offsets_in_chunk = end_in_stream[i0:i1] - (w + size) - start0
-            sid = series_of[i0:i1]
-            row = order[i0:i1] - first_row[sid]
-            t_chunk = t_sorted[i0:i1]
-            ch_chunk = channel_ids[sid]
-            head = np.zeros(i1 - i0, dtype=MESSAGE_HEAD)
-            head["opcode"] = Opcode.MESSAGE
-            head["length"] = 22 + size
-            head["channel_id"] = ch_chunk
-            head["log_time"] = t_chunk
-            records = np.empty(int(end_in_stream[i1 - 1]) - start0, dtype=np.uint8)
-            for j in np.unique(sid).tolist():
-                sel = np.nonzero(sid == j)[0]
-                s, r = series[j], row[sel]
-                head["sequence"][sel] = r if s.sequence is None else s.sequence[r]
-                head["publish_time"][sel] = (s.log_time_ns if s.publish_time_ns is None else s.publish_time_ns)[r]
-                if isinstance(s.payloads, S.EncodedTopic):
-                    S.scatter_rows(records, offsets_in_chunk[sel] + w, s.payloads.rows(r))
-                    continue
-                blk, src, length = block_of_row[j][r], offset_of_row[j][r], size[sel]
-                groups, inverse = np.unique(blk * (int(length.max()) + 1) + length, return_inverse=True)
-                for g in range(len(groups)):
-                    in_group = np.nonzero(inverse == g)[0]
-                    S.scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
-                                   S.rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
-            S.scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(i1 - i0, w))
-            compressed = zstandard.compress(records)
-            chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
-                          message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
-                          uncompressed_size=len(records))
-            chunk_bytes = _record_bytes(chunk)
-            chunk_start = self._write(chunk_bytes)
-            index_offsets = {}
-            index_start = self._pos
-            for cid in np.unique(ch_chunk).tolist():
-                sel = ch_chunk == cid
-                entries = np.zeros(int(sel.sum()), dtype=_INDEX_ENTRY)
-                entries["log_time"] = t_chunk[sel]
-                entries["offset"] = offsets_in_chunk[sel]
-                body = entries.tobytes()
-                index_offsets[cid] = self._write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid,
-                                                             len(body)) + body)
-            chunk_indexes.append(ChunkIndex(message_start_time=chunk.message_start_time,
-                                            message_end_time=chunk.message_end_time, chunk_start_offset=chunk_start,
-                                            chunk_length=len(chunk_bytes), message_index_offsets=index_offsets,
-                                            message_index_length=self._pos - index_start, compression="zstd",
-                                            compressed_size=len(compressed), uncompressed_size=len(records)))
-            i0 = i1
-        counts: dict = {}
-        for s in series:
-            counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)
-        return chunk_indexes, dict(sorted(counts.items())), int(t_sorted[0]), int(t_sorted[-1]), n
 
 
 def _float_str(x: float) -> str:
@@ -416,8 +82,8 @@ def _metadata_records(meas: Measurements, extra: Optional[dict]) -> list[tuple[s
 def write_log(path, meas: Measurements, *, metadata: Optional[dict] = None) -> None:
     """Write ``meas`` as an input log (topics in the module docstring), atomically."""
     records = _metadata_records(meas, metadata)
-    with atomic_output(path) as stream:
-        out = _McapFile(stream)
+    with atomic_output(path, "MCAP output", LogError) as stream:
+        out = McapFile(stream)
         n = len(meas.gyro_t_ns)
         orientation = np.zeros((n, 4))
         orientation[:, 3] = 1.0                       # identity, flagged unknown by the covariance
@@ -486,11 +152,10 @@ def write_fused(path, est: Estimate, *, copy_from: Optional[str] = None, dense: 
             raise LogError(f"{os.fspath(path)}: expected an output path other than the input copy_from, "
                            f"got the same file")
         scan = scan_mcap(copy_from, keep_all=True)
-    k = len(est.t_ns)
-    with atomic_output(path) as stream:
-        out = _McapFile(stream, profile=(scan.header.profile if scan is not None and scan.header else S.PROFILE))
+    with atomic_output(path, "MCAP output", LogError) as stream:
+        out = McapFile(stream, profile=(scan.header.profile if scan is not None and scan.header else S.PROFILE))
         if scan is not None:
-            _copy_input(out, scan)
+            copy_input(out, scan)
         _fused_topics(out, est.frame, est.t_ns, est.q_ref_body_wxyz, est.gyro_bias_body_rad_s, est.cov_att_rad2,
                       est.cov_bias_rad2_s2, est.omega_body_rad_s, dense=dense, extras=extras,
                       truth_bias=scan is None or S.TOPIC_TRUTH_BIAS not in scan.topics())
@@ -528,7 +193,6 @@ def _fused_topics(out, frame: str, t_ns, q_ref_body_wxyz, gyro_bias_body_rad_s, 
                   extras: Optional[FusedExtras] = None, truth_bias: bool = True) -> None:
     """The output topics (``logs/__init__``) of K estimate epochs (``/fusion/imu``, ``/tf``: dense's rows),
     and the extras' diagnostic topics (``truth_bias``: also ``/truth/gyro_bias`` when they have it)."""
-    k = len(t_ns)
     t_att, q_att, cov_att, om = t_ns, q_ref_body_wxyz, cov_att_rad2, omega_body_rad_s
     if dense is not None:
         t_att, q_att, cov_att, om = dense.t_ns, dense.q_ref_body_wxyz, dense.cov_att_rad2, dense.omega_body_rad_s
@@ -578,7 +242,7 @@ class _Messages:
 
     def topic(self, topic: str, schema_name: str, stamp_ns, frame_id: str, **fields) -> None:
         stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
-        payloads = S.encode(schema_name, stamp_ns, frame_id, **fields)
+        payloads = encode(schema_name, stamp_ns, frame_id, **fields)
         self.items += [(topic, schema_name, int(t), p) for t, p in zip(stamp_ns.tolist(), payloads)]
 
 
@@ -604,8 +268,8 @@ class FusedStreamWriter:
         if frame not in REFERENCE_FRAMES:
             raise ConfigError(f"estimate frame: expected one of {REFERENCE_FRAMES}, got {frame!r}")
         self.path, self.estimator, self.frame, self.flush_every = os.fspath(path), estimator, frame, int(flush_every)
-        self._cm = atomic_output(path)
-        self._out = _McapFile(self._cm.__enter__())
+        self._cm = atomic_output(path, "MCAP output", LogError)
+        self._out = McapFile(self._cm.__enter__())
         self._rows: list = []
         self.epochs = 0
         self._open = True
@@ -645,7 +309,7 @@ class FusedStreamWriter:
             self._cm.__exit__(RuntimeError, RuntimeError("aborted"), None)
 
 
-def _copy_input(out: _McapFile, scan) -> None:
+def copy_input(out: McapFile, scan) -> None:
     meta_names = {name for name, _ in scan.metadata}
     was_fused = "fusion" in meta_names
     dropped = set(FUSED_TOPICS) | ({S.TOPIC_TF} if was_fused else set())
@@ -658,7 +322,7 @@ def _copy_input(out: _McapFile, scan) -> None:
             continue
         new_id = out.register_channel(ch.topic, ch.message_encoding, schema_ids[ch.schema_id], ch.metadata)
         if cd.log_time_ns:
-            out.series.append(_Series(new_id, cd.log_time_ns.array(), cd.payloads, cd.publish_time_ns.array(),
+            out.series.append(Series(new_id, cd.log_time_ns.array(), cd.payloads, cd.publish_time_ns.array(),
                                       cd.sequence.array()))
     for name, values in scan.metadata:
         if not (was_fused and name == "fusion"):

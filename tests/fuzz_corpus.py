@@ -45,6 +45,7 @@ import lz4.frame
 import numpy as np
 import zstandard
 
+from logs import cdr
 from logs import schemas as S
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -89,8 +90,8 @@ class FdpChooser:
 
 
 def _small_chunks(size: int):
-    import logs.writer
-    return _patched(logs.writer, "CHUNK_SIZE_BYTES", size)
+    import logs.mcap_file
+    return _patched(logs.mcap_file, "CHUNK_SIZE_BYTES", size)
 
 
 @contextlib.contextmanager
@@ -119,8 +120,8 @@ def _mcap_ros2_seed(path: Path, compression: str, chunk_size: int) -> None:
         cid = w.register_channel("/imu", "cdr", sid)
         msid = w.register_schema(S.MAGNETIC_FIELD, "ros2msg", S.MSGDEF_TEXT[S.MAGNETIC_FIELD].encode())
         mcid = w.register_channel("/mag", "cdr", msid)
-        imu = S.encode(S.IMU, t, "imu_link", angular_velocity=omega)
-        mag = S.encode(S.MAGNETIC_FIELD, t[::3], "imu_link", magnetic_field=b)
+        imu = cdr.encode(S.IMU, t, "imu_link", angular_velocity=omega)
+        mag = cdr.encode(S.MAGNETIC_FIELD, t[::3], "imu_link", magnetic_field=b)
         for i, ti in enumerate(t.tolist()):
             w.add_message(cid, ti, imu[i], ti)
             if i % 3 == 0:
@@ -137,8 +138,8 @@ def _unchunked_seed(path: Path) -> None:
         w = McapWriter(fh, use_chunking=False, repeat_channels=False, repeat_schemas=False)
         w.start("ros2", "fuzz-seed")
         for topic, name, payloads in (
-                ("/imu", S.IMU, S.encode(S.IMU, t, "imu", angular_velocity=rng.normal(size=(30, 3)))),
-                ("/mag", S.MAGNETIC_FIELD, S.encode(S.MAGNETIC_FIELD, t, "imu",
+                ("/imu", S.IMU, cdr.encode(S.IMU, t, "imu", angular_velocity=rng.normal(size=(30, 3)))),
+                ("/mag", S.MAGNETIC_FIELD, cdr.encode(S.MAGNETIC_FIELD, t, "imu",
                                                     magnetic_field=rng.normal(size=(30, 3)) * 3e-6 + 3e-5))):
             cid = w.register_channel(topic, "cdr", w.register_schema(name, "ros2msg", S.MSGDEF_TEXT[name].encode()))
             for ti, p in zip(t.tolist(), payloads):
@@ -353,7 +354,7 @@ def _cdr_layout(schema: str, strlens: tuple):
     """(names, formats, offsets, pending) of ``schema`` for the string lengths known so far (cached)."""
     key = (schema, strlens)
     if key not in _CDR_CACHE:
-        names, formats, offsets, _end, pending = S._walk(S.LAYOUT_SPECS[schema], strlens)
+        names, formats, offsets, _end, pending = cdr._walk(cdr.LAYOUT_SPECS[schema], strlens)
         items = []
         for name, fmt, off in zip(names[1:], formats[1:], offsets[1:]):
             kind, count = (fmt[0], fmt[1][0]) if isinstance(fmt, tuple) else (fmt, 1)
@@ -366,7 +367,7 @@ def _cdr_layout(schema: str, strlens: tuple):
 
 def _cdr_strlens(buf, payload: int, n: int, schema: str) -> Optional[tuple]:
     """The string lengths of one CDR payload of our types, or None when the payload does not fit."""
-    if schema not in S.LAYOUT_SPECS or n < 8:
+    if schema not in cdr.LAYOUT_SPECS or n < 8:
         return None
     strlens: tuple = ()
     for _ in range(4):

@@ -12,7 +12,8 @@ import re
 import numpy as np
 
 from fusion.foxglove_layout import TRUTH_FRAMES, TRUTH_TOPICS, named_frames, named_paths
-from logs.reader import decode_topic, scan_mcap
+from logs.mcap_walk import scan_mcap
+from logs.topics import decode_topic
 
 NUMERIC = {"float64", "float32", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64"}
 

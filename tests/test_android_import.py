@@ -18,7 +18,8 @@ from scipy.spatial.transform import Rotation
 from fusion.errors import ConfigError, LogError
 from fusion.importcli import add_parsers
 from logs.importers.android import INRIA_SITE, read_android
-from logs.reader import read_log, scan_mcap
+from logs.mcap_walk import scan_mcap
+from logs.reader import read_log
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "smartphones"
 TRIALS = ("Guillaume_Nexus5_NoDist_Phoning", "Guillaume_Nexus5_Dist_FrontPocket")

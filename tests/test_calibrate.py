@@ -15,13 +15,14 @@ from scipy.spatial.transform import Rotation
 
 from factors import R, gravity
 from fusion.calibrate import (apply_mag_calibration, calibration_from_dict, fit_mag_calibration,
-                              load_mag_calibration, real_sensor_noise, save_mag_calibration)
+                              load_mag_calibration, real_sensor_noise)
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators import EstimatorConfig, get_estimator
 from fusion.estimators.graph import build_problem, with_declination
 from fusion.importcli import add_parsers, apply_run_options, run_config_overrides
 from fusion.simulate import simulate
 from fusion.simulate.profiles import HMC5883L
+from logs.calibration_json import save_mag_calibration
 from logs.writer import write_log
 from tests.factor_check import analytic_whitened_jacobian, numerical_whitened_jacobian
 

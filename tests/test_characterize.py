@@ -8,14 +8,16 @@ import time
 import numpy as np
 import pytest
 
-from fusion.characterize import (BI_FACTOR, characterize, characterize_cli_rows, format_characterization)
+from fusion.allan import BI_FACTOR
+from fusion.characterize import characterize, characterize_cli_rows, format_characterization
 from fusion.errors import ConfigError
 from fusion.estimators.base import EstimatorConfig
-from fusion.noise_file import NoiseModel, read_noise_file, write_noise_file, write_noise_model
+from fusion.noise_file import NoiseModel, read_noise_file
 from fusion.simulate import simulate
 from fusion.simulate.profiles import HMC5883L, MPU6050
 from fusion.types import Measurements
 from fusion.units import DEG_H_PER_RAD_S, RAD_S_PER_DEG_H
+from logs.noise_yaml import write_noise_file, write_noise_model
 
 RATE_HZ = 100.0
 N_MPU = MPU6050.noise_density_rad_s_sqrt_hz          # 8.7e-5 rad/s/sqrt(Hz) = 0.3 deg/sqrt(h)

@@ -26,13 +26,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tests import fuzz_corpus as fc
+import logs.mcap_file
 import logs.writer
 from fusion.cli import main
 from fusion.errors import LogError, LogUnitsError
 from fusion.types import Measurements
 from logs import log_info, read_log
+from logs import cdr
 from logs import schemas as S
-from logs.reader import GAP_FACTOR, MAX_CHUNK_UNCOMPRESSED_BYTES
+from logs.checks import GAP_FACTOR
+from logs.mcap_walk import MAX_CHUNK_UNCOMPRESSED_BYTES
 
 T0_NS = 1_700_000_000_000_000_000
 FUZZ_SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True,
@@ -226,7 +229,7 @@ def test_huge_claimed_sizes_fail_fast_with_small_memory(seeds, tmp_path, case):
 
 
 def test_bounded_chunk_limits_are_documented():
-    import logs.reader as R
+    import logs.mcap_walk as R
     assert R.MAX_CHUNK_UNCOMPRESSED_BYTES == 1 << 30 and R.MAX_CHUNK_RATIO == 64
     assert "MAX_CHUNK_UNCOMPRESSED_BYTES" in R.__doc__ and "MAX_CHUNK_RATIO" in R.__doc__
 
@@ -273,7 +276,7 @@ class _Boom(Exception):
 
 def _fail_after(monkeypatch, n_calls: int, exc: BaseException):
     """The writer's chunk encoder (zstd) raises on its n-th call: a failure midway through a file."""
-    real = logs.writer.zstandard.compress
+    real = logs.mcap_file.zstandard.compress
     calls = {"n": 0}
 
     def compress(data, *a, **k):
@@ -282,8 +285,8 @@ def _fail_after(monkeypatch, n_calls: int, exc: BaseException):
             raise exc
         return real(data, *a, **k)
 
-    monkeypatch.setattr(logs.writer.zstandard, "compress", compress)
-    monkeypatch.setattr(logs.writer, "CHUNK_SIZE_BYTES", 8 * 1024)
+    monkeypatch.setattr(logs.mcap_file.zstandard, "compress", compress)
+    monkeypatch.setattr(logs.mcap_file, "CHUNK_SIZE_BYTES", 8 * 1024)
     return calls
 
 
@@ -319,16 +322,16 @@ def test_killed_writer_leaves_the_previous_output(short_log, tmp_path):
     out.write_bytes(fc.PREVIOUS_OUTPUT)
     code = (
         "import os, signal, sys\n"
-        "import logs.writer\n"
-        "real = logs.writer.zstandard.compress\n"
+        "import logs.mcap_file\nimport logs.writer\n"
+        "real = logs.mcap_file.zstandard.compress\n"
         "calls = [0]\n"
         "def compress(data, *a, **k):\n"
         "    calls[0] += 1\n"
         "    if calls[0] == 3:\n"
         "        os.kill(os.getpid(), signal.SIGKILL)\n"
         "    return real(data, *a, **k)\n"
-        "logs.writer.zstandard.compress = compress\n"
-        "logs.writer.CHUNK_SIZE_BYTES = 8192\n"
+        "logs.mcap_file.zstandard.compress = compress\n"
+        "logs.mcap_file.CHUNK_SIZE_BYTES = 8192\n"
         "from fusion.cli import main\n"
         f"main(['run', {str(short_log)!r}, '-o', {str(out)!r}, '--no-check', '--estimator', 'mekf'])\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=fc.REPO, capture_output=True, timeout=300,
@@ -357,9 +360,9 @@ def _write_raw(path: Path, gyro_stamps_ns, mag_stamps_ns, *, omega=None, b=None,
         cid = w.register_channel("/imu", "cdr", w.register_schema(S.IMU, "ros2msg", S.MSGDEF_TEXT[S.IMU].encode()))
         mid = w.register_channel("/mag", "cdr", w.register_schema(S.MAGNETIC_FIELD, "ros2msg",
                                                                   S.MSGDEF_TEXT[S.MAGNETIC_FIELD].encode()))
-        # negative stamps cannot go through S.encode (split_stamp checks): pack sec/nanosec here
+        # negative stamps cannot go through cdr.encode (split_stamp checks): pack sec/nanosec here
         def payloads(schema, stamps, **fields):
-            out = S.encode(schema, np.zeros(len(stamps), dtype=np.int64) + T0_NS, "body", **fields)
+            out = cdr.encode(schema, np.zeros(len(stamps), dtype=np.int64) + T0_NS, "body", **fields)
             fixed = []
             for p, t in zip(out, stamps.tolist()):
                 sec, nsec = divmod(t, 1_000_000_000)

@@ -18,7 +18,8 @@ from fusion.importcli import add_parsers
 from logs.importers import write_imported
 from logs.importers.csv import read_csv
 from logs.importers.serial import HMC5883L_LSB_PER_GAUSS, read_serial
-from logs.reader import read_log, scan_mcap
+from logs.mcap_walk import scan_mcap
+from logs.reader import read_log
 
 GOOD = ("X: {mx:.2f} [mG],\t Y: {my:.2f} [mG],\t Z: {mz:.2f}  [mG],\t\t Direccion: 123.40 [Grados]\t\t  "
         "X: {gx:.2f} [Grad/s], Y: {gy:.2f} [Grad/s], Z: f [Grad/s]")

@@ -247,6 +247,7 @@ def test_orbit_stream_is_the_simulated_orbit_in_continuous_blocks():
 
 def test_foxglove_client_sees_the_fused_file_topics_and_the_layout_resolves_on_them():
     from fusion.foxglove_layout import layout, named_paths
+    from logs import cdr
     from logs import schemas as S
     from logs.writer import FUSED_SCHEMAS
     from tests.layout_check import NUMERIC, resolve
@@ -305,13 +306,13 @@ def test_foxglove_client_sees_the_fused_file_topics_and_the_layout_resolves_on_t
     for p in named_paths(layout("eci")):
         topic, *fields = p.split(".")
         assert resolve(by_topic[topic]["schema"], fields) in NUMERIC, p
-    tf = S.decode(S.TF_MESSAGE, [m for _, m in got[7]])
+    tf = cdr.decode(S.TF_MESSAGE, [m for _, m in got[7]])
     assert set(tf["child_frame_id"]) == {live.BODY_FRAME, live.TRUTH_BODY_FRAME} and set(tf["frame_id"]) == {"eci"}
     assert all(t > 1_700_000_000 * 10**9 for t, _ in got[7])      # the stream's stamps, ns since the epoch
-    err = S.decode(S.ATTITUDE_ERROR, [m for _, m in got[8]])
+    err = cdr.decode(S.ATTITUDE_ERROR, [m for _, m in got[8]])
     np.testing.assert_allclose(err["angle_rad"], np.linalg.norm(err["rotation_vector_rad"], axis=1), rtol=1e-12)
     assert np.all(err["angle_deg"] < 20.0)         # a filter on the orbit: degrees after alignment, not noise
-    res = S.decode(S.MAG_RESIDUAL, [m for _, m in got[9]])
+    res = cdr.decode(S.MAG_RESIDUAL, [m for _, m in got[9]])
     # the filtered prediction of the latest epoch: a few sensor sigmas (200 nT), not the 20-50 uT field
     assert len(res["norm_tesla"]) and np.median(res["norm_tesla"]) < 2e-6, res["norm_tesla"]
 

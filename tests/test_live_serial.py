@@ -14,7 +14,8 @@ from fusion.errors import LogError
 from fusion.live_serial import LineClock
 from fusion.simulate import simulate
 from fusion.units import DEG_H_PER_RAD_S
-from logs.reader import read_fused, read_log, scan_mcap
+from logs.mcap_walk import scan_mcap
+from logs.reader import read_fused, read_log
 from logs.serial_lines import BLANK, HEADER, MALFORMED, OK, CsvLines, GyroZMissing, ThesisLines
 from fusion.foxglove_layout import layout
 from tests.layout_check import check_file

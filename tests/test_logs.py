@@ -28,12 +28,15 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
-import logs.writer
+import logs.mcap_file
+import logs.mcap_walk
+import logs.topics
 from fusion.errors import ConfigError, LogError, LogUnitsError
 from fusion.types import Estimate, GnssTrack, Measurements, Orbit, Site, Truth
 from logs import format_info, log_info, read_fused, read_log, write_fused, write_log
+from logs import cdr
 from logs import schemas as S
-from logs.reader import scan_mcap
+from logs.mcap_walk import scan_mcap
 
 REPO = Path(__file__).resolve().parents[1]
 ROS2_DATA = REPO.parent / "shared" / "data" / "ros2_mcap"
@@ -295,19 +298,19 @@ def _random_fields(rng, schema_name: str, n: int) -> dict:
 
 
 def _ros_to_row(schema_name: str, msg) -> dict:
-    return S._row_from_ros(schema_name, msg)      # field extraction only; the bytes were decoded by mcap_ros2
+    return cdr._row_from_ros(schema_name, msg)      # field extraction only; the bytes were decoded by mcap_ros2
 
 
-@pytest.mark.parametrize("schema_name", sorted(S.LAYOUT_SPECS))
+@pytest.mark.parametrize("schema_name", sorted(cdr.LAYOUT_SPECS))
 @pytest.mark.parametrize("frame_id", ["body", "", "ardrone_base_link", "ab"])   # string lengths shift alignment
 def test_our_cdr_matches_mcap_ros2_both_ways(rng, schema_name, frame_id):
     n = 4
     t = _times(n, 12_345_678)
     fields = _random_fields(rng, schema_name, n)
-    ours = S.encode(schema_name, t, frame_id, child_frame_id="body", **fields)
+    ours = cdr.encode(schema_name, t, frame_id, child_frame_id="body", **fields)
     decoder = generate_dynamic(schema_name, S.MSGDEF_TEXT[schema_name])[schema_name]
     encoder = serialize_dynamic(schema_name, S.MSGDEF_TEXT[schema_name])[schema_name]
-    ours_decoded = S.decode(schema_name, ours)
+    ours_decoded = cdr.decode(schema_name, ours)
     for i in range(n):
         msg = decoder(ours[i])                                  # mcap_ros2 reads our bytes ...
         row = _ros_to_row(schema_name, msg)
@@ -316,7 +319,7 @@ def test_our_cdr_matches_mcap_ros2_both_ways(rng, schema_name, frame_id):
             np.testing.assert_array_equal(row[name], value[i], err_msg=name)
         theirs = encoder(msg)                                   # ... and writes the very same bytes
         assert theirs == ours[i]
-        assert S.decode(schema_name, [theirs])["stamp_ns"][0] == t[i]
+        assert cdr.decode(schema_name, [theirs])["stamp_ns"][0] == t[i]
     for name, value in fields.items():                           # our decoder reads our bytes
         np.testing.assert_array_equal(ours_decoded[name], value, err_msg=name)
     assert list(ours_decoded["frame_id"]) == [frame_id] * n
@@ -325,12 +328,12 @@ def test_our_cdr_matches_mcap_ros2_both_ways(rng, schema_name, frame_id):
 def test_decoder_handles_mixed_frame_ids_and_falls_back_for_big_endian(rng):
     t = _times(6, 1_000)
     f = _random_fields(rng, S.VECTOR3_STAMPED, 6)
-    payloads = S.encode(S.VECTOR3_STAMPED, t[:3], "a", vector=f["vector"][:3]) + \
-        S.encode(S.VECTOR3_STAMPED, t[3:5], "frame_two", vector=f["vector"][3:5])
+    payloads = cdr.encode(S.VECTOR3_STAMPED, t[:3], "a", vector=f["vector"][:3]) + \
+        cdr.encode(S.VECTOR3_STAMPED, t[3:5], "frame_two", vector=f["vector"][3:5])
     # a big-endian CDR message (representation id 00 00) takes the mcap_ros2 fallback
     be = struct.pack(">HHiiI", 0, 0, int(t[5] // 10**9), int(t[5] % 10**9), 2) + b"b\x00" + b"\x00" * 2 + \
         struct.pack(">ddd", *f["vector"][5])
-    d = S.decode(S.VECTOR3_STAMPED, payloads + [be])
+    d = cdr.decode(S.VECTOR3_STAMPED, payloads + [be])
     np.testing.assert_array_equal(d["vector"], f["vector"])
     np.testing.assert_array_equal(d["stamp_ns"], t)
     assert list(d["frame_id"]) == ["a"] * 3 + ["frame_two"] * 2 + ["b"]
@@ -341,22 +344,22 @@ def test_decode_of_some_fields_gives_the_full_decode_of_those(rng):
     row that needs the mcap_ros2 fallback (a big-endian payload)."""
     t = _times(6, 10_000_000)
     f = _random_fields(rng, S.IMU, 6)
-    payloads = S.encode(S.IMU, t, "body", **f)
-    full = S.decode(S.IMU, payloads)
-    some = S.decode(S.IMU, payloads, fields=("angular_velocity",))
+    payloads = cdr.encode(S.IMU, t, "body", **f)
+    full = cdr.decode(S.IMU, payloads)
+    some = cdr.decode(S.IMU, payloads, fields=("angular_velocity",))
     assert set(some) == {"stamp_ns", "stamp_ok", "angular_velocity"}
     for name in some:
         np.testing.assert_array_equal(some[name], full[name])
     v = _random_fields(rng, S.VECTOR3_STAMPED, 3)["vector"]
     be = struct.pack(">HHiiI", 0, 0, int(t[2] // 10**9), int(t[2] % 10**9), 2) + b"b\x00" + b"\x00" * 2 + \
         struct.pack(">ddd", *v[2])                # representation id 00 00: CDR big-endian, the fallback
-    vec = S.encode(S.VECTOR3_STAMPED, t[:2], "a", vector=v[:2]) + [be]
-    d = S.decode(S.VECTOR3_STAMPED, vec, fields=("vector",))
+    vec = cdr.encode(S.VECTOR3_STAMPED, t[:2], "a", vector=v[:2]) + [be]
+    d = cdr.decode(S.VECTOR3_STAMPED, vec, fields=("vector",))
     assert set(d) == {"stamp_ns", "stamp_ok", "vector"}
     np.testing.assert_array_equal(d["vector"], v)
     np.testing.assert_array_equal(d["stamp_ns"], t[:3])
     with pytest.raises(KeyError, match="no fields"):
-        S.decode(S.IMU, payloads, fields=("angular_rate",))
+        cdr.decode(S.IMU, payloads, fields=("angular_rate",))
 
 
 def _write_with_mcap_ros2(path, *, imu_topics=("/imu",), mag_topic="/mag", stamps=None, rng=None,
@@ -441,7 +444,7 @@ def test_our_file_is_valid_for_mcap_readers(log_path):
     assert counts["/imu"] == len(meas.gyro_t_ns) and counts["/mag"] == len(meas.mag_t_ns)
     assert counts["/truth/gyro_bias"] == len(meas.truth.bias_t_ns)
     assert summary.statistics.message_start_time == T0_NS
-    assert reader.get_header().library == logs.writer.LIBRARY
+    assert reader.get_header().library == logs.mcap_file.LIBRARY
     times = [m.log_time for _, _, m in reader.iter_messages()]
     assert times == sorted(times) and len(times) == summary.statistics.message_count
     assert [md.name for md in reader.iter_metadata()] == ["site", "orbit", "sensor_profile", "scenario"]
@@ -495,7 +498,7 @@ def _decoded_topics(path) -> dict:
     scan = scan_mcap(path, keep_all=True)
     out = {}
     for topic, cds in scan.topics().items():
-        d = logs.reader.decode_topic(scan, topic, cds[0].schema_name, "test")
+        d = logs.topics.decode_topic(scan, topic, cds[0].schema_name, "test")
         d["publish_time_ns"] = np.concatenate([cd.publish_time_ns.array() for cd in cds])
         d["sequence"] = np.concatenate([cd.sequence.array() for cd in cds])
         out[topic] = d
@@ -506,7 +509,7 @@ def test_log_written_read_and_rewritten_decodes_to_identical_arrays(tmp_path, rn
     """write_log -> read_log -> write_log -> read_log, and a fused copy of a fused copy: every array equal
     to the bit (assert_array_equal: NaN rows in the same places). Small chunks, so that every topic spans
     many chunks and the payload blocks of several chunks are joined."""
-    monkeypatch.setattr(logs.writer, "CHUNK_SIZE_BYTES", 16 * 1024)     # ~45 Imu messages a chunk
+    monkeypatch.setattr(logs.mcap_file, "CHUNK_SIZE_BYTES", 16 * 1024)     # ~45 Imu messages a chunk
     meas = make_measurements(rng, n_gyro=3000, n_mag=300)
     write_log(tmp_path / "a.mcap", meas)
     first = read_log(tmp_path / "a.mcap")
@@ -540,7 +543,7 @@ def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, mon
     record-by-record walk gives, and is not taken when the index does not tile the chunk."""
     path, _ = multi_chunk_log
     calls = {"walk": 0}
-    walk = logs.reader._walk_records
+    walk = logs.mcap_walk._walk_records
 
     def counting_walk(*args):
         calls["walk"] += 1
@@ -550,30 +553,31 @@ def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, mon
         return {cid: (cd.log_time_ns.array().tolist(), cd.publish_time_ns.array().tolist(),
                       cd.sequence.array().tolist(), list(cd.payloads)) for cid, cd in scan.channels.items()}
 
-    monkeypatch.setattr(logs.reader, "_walk_records", counting_walk)
+    monkeypatch.setattr(logs.mcap_walk, "_walk_records", counting_walk)
     fast = scan_mcap(path, keep_all=True)
     n_chunks = sum(1 for r in _records(path) if r[0] == Opcode.CHUNK)
     assert n_chunks > 20 and calls["walk"] == 0                          # every chunk read from its index
     imu = next(cd for cd in fast.channels.values() if cd.channel.topic == "/imu")
     assert len(imu.payloads.blocks()) == n_chunks < len(imu.payloads) / 20   # a block a chunk, not one a message
 
-    offsets = logs.reader._indexed_message_offsets
+    offsets = logs.mcap_walk._indexed_message_offsets
     for name, hint in (("no index", lambda buf, end: None),
                        ("an index missing a message", lambda buf, end: (lambda o: None if o is None else o[:-1])(
                            offsets(buf, end))),
                        ("an index with a bogus offset", lambda buf, end: (lambda o: None if o is None else np.sort(
                            np.append(o, o[-1] + 1)))(offsets(buf, end)))):
         calls["walk"] = 0
-        monkeypatch.setattr(logs.reader, "_indexed_message_offsets", hint)
+        monkeypatch.setattr(logs.mcap_walk, "_indexed_message_offsets", hint)
         slow = scan_mcap(path, keep_all=True)
         assert calls["walk"] == n_chunks, name
         assert columns(slow) == columns(fast), name
-    monkeypatch.setattr(logs.reader, "_indexed_message_offsets", offsets)
+    monkeypatch.setattr(logs.mcap_walk, "_indexed_message_offsets", offsets)
 
 
 def test_logs_imports_no_estimator_or_cli():
-    allowed = {"fusion", "fusion.types", "fusion.errors", "fusion.units"}
-    for path in (REPO / "logs").glob("*.py"):
+    # the shared vocabulary, and the one atomic writer (fusion.atomic: plain file plumbing, no format)
+    allowed = {"fusion", "fusion.types", "fusion.errors", "fusion.units", "fusion.atomic"}
+    for path in (REPO / "logs").rglob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
@@ -660,7 +664,7 @@ def test_error_not_an_mcap(tmp_path):
 
 @pytest.fixture
 def multi_chunk_log(tmp_path, rng, monkeypatch):
-    monkeypatch.setattr(logs.writer, "CHUNK_SIZE_BYTES", 16 * 1024)     # ~45 Imu messages a chunk
+    monkeypatch.setattr(logs.mcap_file, "CHUNK_SIZE_BYTES", 16 * 1024)     # ~45 Imu messages a chunk
     meas = make_measurements(rng, n_gyro=1000, n_mag=100, full=False)
     path = tmp_path / "chunks.mcap"
     write_log(path, meas)
@@ -784,7 +788,7 @@ def test_info_flags_a_static_log_in_deg_s(tmp_path, rng):
 
 def _raw_log(path, *, topic="/imu", schema_name=S.IMU, encoding="cdr", payload=None):
     """A log with one odd channel plus a good /mag, written by mcap's plain Writer."""
-    good = S.encode(S.MAGNETIC_FIELD, _times(3, 1000), "m", magnetic_field=np.full((3, 3), 2e-5))
+    good = cdr.encode(S.MAGNETIC_FIELD, _times(3, 1000), "m", magnetic_field=np.full((3, 3), 2e-5))
     with open(path, "wb") as fh:
         w = McapWriter(fh)
         w.start("ros2", "test")
@@ -792,7 +796,7 @@ def _raw_log(path, *, topic="/imu", schema_name=S.IMU, encoding="cdr", payload=N
         cid = w.register_channel(topic, encoding, sid)
         msid = w.register_schema(S.MAGNETIC_FIELD, "ros2msg", S.MSGDEF_TEXT[S.MAGNETIC_FIELD].encode())
         mcid = w.register_channel("/mag", "cdr", msid)
-        data = payload if payload is not None else S.encode(S.IMU, _times(1, 1), "b")[0]
+        data = payload if payload is not None else cdr.encode(S.IMU, _times(1, 1), "b")[0]
         w.add_message(cid, T0_NS, data, T0_NS)
         for i, p in enumerate(good):
             w.add_message(mcid, T0_NS + i, p, T0_NS + i)
@@ -807,8 +811,8 @@ def test_unchunked_file_is_read(tmp_path, rng):
     with open(tmp_path / "flat.mcap", "wb") as fh:
         w = McapWriter(fh, use_chunking=False, repeat_channels=False, repeat_schemas=False)
         w.start("ros2", "test")
-        for topic, name, payloads in (("/imu", S.IMU, S.encode(S.IMU, t, "imu", angular_velocity=omega)),
-                                      ("/mag", S.MAGNETIC_FIELD, S.encode(S.MAGNETIC_FIELD, t, "imu",
+        for topic, name, payloads in (("/imu", S.IMU, cdr.encode(S.IMU, t, "imu", angular_velocity=omega)),
+                                      ("/mag", S.MAGNETIC_FIELD, cdr.encode(S.MAGNETIC_FIELD, t, "imu",
                                                                           magnetic_field=b))):
             cid = w.register_channel(topic, "cdr", w.register_schema(name, "ros2msg", S.MSGDEF_TEXT[name].encode()))
             for ti, p in zip(t.tolist(), payloads):
@@ -859,7 +863,7 @@ def test_failed_write_leaves_no_partial_and_keeps_the_old_file(log_path, rng, mo
         self._write(b"half a file")
         raise OSError("disk full")
 
-    monkeypatch.setattr(logs.writer._McapFile, "_write_chunks", boom)
+    monkeypatch.setattr(logs.mcap_file.McapFile, "_write_chunks", boom)
     with pytest.raises(OSError, match="disk full"):
         write_log(path, meas)
     with pytest.raises(OSError, match="disk full"):

@@ -1,4 +1,4 @@
-"""Bounded-memory replay (issue #10, resource bounds): ``logs.reader.LogStream`` reads a log part by part,
+"""Bounded-memory replay (issue #10, resource bounds): ``logs.stream.LogStream`` reads a log part by part,
 ``fusion.replay.StreamReplay`` cuts the parts into the live engine's blocks, and ``fusion run --stream``
 writes the estimates as they come (``logs.writer.FusedStreamWriter``).
 
@@ -17,7 +17,8 @@ import pytest
 from fusion.cli import main
 from fusion.live import LogReplay
 from fusion.replay import StreamReplay
-from logs.reader import LogStream, read_fused, read_log
+from logs.reader import read_fused, read_log
+from logs.stream import LogStream
 
 
 @pytest.fixture(scope="module")

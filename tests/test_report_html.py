@@ -15,7 +15,8 @@ import pytest
 
 from fusion.cli import main as cli_main
 from fusion.foxglove_layout import layout
-from logs.reader import decode_topic, scan_mcap
+from logs.mcap_walk import scan_mcap
+from logs.topics import decode_topic
 from tests.layout_check import check_file
 
 CHROMIUM = "/usr/bin/chromium"

@@ -10,7 +10,7 @@ shared ``write_imported`` here:
 - ``broad``   BROAD benchmark trials (HDF5, h5py), with the optical truth.
 
 Conventions checked on the way in (``check_imported``): times int64 ns UTC and strictly increasing,
-gyro rad/s and magnetic field tesla (the reader's units gate, ``logs.reader.check_units``), the
+gyro rad/s and magnetic field tesla (the reader's units gate, ``logs.checks.check_units``), the
 accelerometer's median |f| either ~g (a ground log) or ~0 (free fall). What each importer assumed
 (time source, body / reference frame convention, unit conversions, counts of dropped or malformed
 input) goes into a metadata record ``import`` of the written log, so it travels with the data.
@@ -28,19 +28,22 @@ from typing import Optional
 
 import numpy as np
 
+from fusion.atomic import atomic_output
 from fusion.errors import ConfigError, LogError
 from fusion.types import Measurements
 
 from .. import schemas as S
-from ..reader import check_units, scan_mcap
-from ..writer import _copy_input, _McapFile, atomic_output, write_log
+from ..checks import check_units
+from ..mcap_file import McapFile
+from ..mcap_walk import scan_mcap
+from ..writer import copy_input, write_log
 
 IMPORT_RECORD = "import"
 
 
 @dataclass(frozen=True)
 class ExtraTopic:
-    """A topic written beside the contract's (e.g. ``/px4/attitude``): ``fields`` as ``logs.schemas.encode``."""
+    """A topic written beside the contract's (e.g. ``/px4/attitude``): ``fields`` as ``logs.cdr.encode``."""
 
     topic: str
     schema_name: str
@@ -147,9 +150,9 @@ def write_imported(path, imported: Imported, *, source_path: Optional[str] = Non
     try:
         write_log(tmp, imported.meas, metadata=metadata)
         scan = scan_mcap(tmp, keep_all=True)
-        with atomic_output(out) as stream:
-            mf = _McapFile(stream)
-            _copy_input(mf, scan)
+        with atomic_output(out, "MCAP output", LogError) as stream:
+            mf = McapFile(stream)
+            copy_input(mf, scan)
             for x in imported.extra_topics:
                 if len(x.t_ns):
                     mf.topic(x.topic, x.schema_name, x.t_ns, x.frame_id, **x.fields)

@@ -1,0 +1,298 @@
+"""The MCAP file we write (``McapFile``): records, chunks, message indexes and the summary, in bulk.
+
+Deterministic: the same input gives the same bytes. Nothing depends on the clock (MCAP
+log_time = publish_time = header.stamp), the header's library string is fixed (``LIBRARY``),
+metadata records are written in a fixed order, and zstd chunk compression is deterministic for a
+given zstandard version. Messages of all topics are interleaved in log-time order (ties: in the
+order the topics are listed below, then in sample order).
+"""
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
+                          Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
+
+import fusion
+from fusion.errors import ConfigError
+
+from . import schemas as S
+from .cdr import EncodedTopic
+from .mcap_scan import MCAP_MAGIC, MESSAGE_HEAD
+from .payloads import Payloads, rows_view, scatter_rows
+
+LIBRARY = f"satfusion-logs/{fusion.__version__}"
+CHUNK_SIZE_BYTES = 1024 * 1024
+
+
+#
+# mcap's Writer costs ~7 us per message in Python (Message.write, ChunkBuilder, MessageIndex); a
+# one-hour log has ~540,000 messages. So Message and MessageIndex records, the only per-message
+# ones, are packed here with numpy, in bulk; every other record (Header, Schema, Channel, Chunk,
+# Metadata, Attachment, DataEnd, Statistics, ChunkIndex, MetadataIndex, AttachmentIndex,
+# SummaryOffset, Footer) is serialised by mcap's own record classes. Layout: magic, Header, the
+# Schema and Channel records, zstd chunks (each followed by its MessageIndex records), attachments,
+# metadata, DataEnd, then the summary (schemas, channels, statistics, chunk / attachment /
+# metadata indexes, summary offsets), Footer, magic: the same summary mcap's Writer produces.
+# A chunk's records are assembled in one numpy buffer (heads and payload rows copied in through
+# strided views); our topics are CDR-encoded a chunk at a time (``logs.cdr.EncodedTopic``) and a
+# copied input keeps the payload blocks its scan made, so no Python object exists per message and a
+# topic's payload bytes never exist all at once.
+
+_INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
+
+
+def record_bytes(record) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+@dataclass
+class Series:
+    channel_id: int
+    log_time_ns: np.ndarray        # (n,) int64
+    payloads: object               # n payloads: Payloads (bytes in blocks) or EncodedTopic (encoded per chunk)
+    publish_time_ns: Optional[np.ndarray] = None
+    sequence: Optional[np.ndarray] = None
+
+
+class McapFile:
+    """Collects schemas, channels, messages, metadata and attachments; ``finish`` writes the file."""
+
+    def __init__(self, stream, profile: str = S.PROFILE):
+        self.stream = stream
+        self.profile = profile
+        self.schemas: list[Schema] = []
+        self.channels: list[Channel] = []
+        self.series: list[Series] = []
+        self.metadata: list[tuple[str, dict]] = []
+        self.attachments: list[Attachment] = []
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[tuple, int] = {}
+        self._pos = 0
+        self._begun = False
+        self._chunk_indexes: list = []
+        self._counts: dict = {}
+        self._t_min: Optional[int] = None
+        self._t_max: Optional[int] = None
+        self._n_messages = 0
+
+    # -- registration -------------------------------------------------------------------------
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        self.schemas.append(Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data))
+        if self._begun:
+            self._write(record_bytes(self.schemas[-1]))
+        return len(self.schemas)
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
+        self.channels.append(Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
+                                     schema_id=schema_id, metadata=dict(metadata or {})))
+        if self._begun:                   # streaming: a channel first seen after the start goes out now
+            self._write(record_bytes(self.channels[-1]))
+        return len(self.channels)
+
+    def our_schema(self, schema_name: str) -> int:
+        if schema_name not in self._schema_ids:
+            self._schema_ids[schema_name] = self.register_schema(
+                schema_name, S.SCHEMA_ENCODING, S.MSGDEF_TEXT[schema_name].encode())
+        return self._schema_ids[schema_name]
+
+    def topic(self, topic: str, schema_name: str, stamp_ns: np.ndarray, frame_id: str, **fields) -> None:
+        """Encode one topic's messages (log_time = publish_time = stamp, sequence = index)."""
+        stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
+        try:
+            payloads = EncodedTopic(schema_name, stamp_ns, frame_id, **fields)
+        except ValueError as exc:
+            raise ConfigError(f"topic {topic!r}: {exc}") from None
+        key = (topic, schema_name)
+        if key not in self._channel_ids:          # the same topic again (a streamed flush): same channel
+            self._channel_ids[key] = self.register_channel(topic, S.MESSAGE_ENCODING, self.our_schema(schema_name))
+        channel_id = self._channel_ids[key]
+        seq = np.arange(len(payloads)) + self._counts.get(channel_id, 0) \
+            + sum(len(x.log_time_ns) for x in self.series if x.channel_id == channel_id)
+        self.series.append(Series(channel_id, stamp_ns, payloads, sequence=seq))
+
+    def add_metadata(self, name: str, values: dict) -> None:
+        self.metadata.append((name, dict(values)))
+
+    # -- writing ------------------------------------------------------------------------------
+    def _write(self, data: bytes) -> int:
+        start = self._pos
+        self.stream.write(data)
+        self._pos += len(data)
+        return start
+
+    def begin(self) -> None:
+        """Magic, Header, and the Schema and Channel records registered so far (once)."""
+        if self._begun:
+            return
+        self._write(MCAP_MAGIC)
+        self._write(record_bytes(Header(profile=self.profile, library=LIBRARY)))
+        for record in self.schemas + self.channels:
+            self._write(record_bytes(record))
+        self._begun = True
+
+    def flush(self) -> None:
+        """Write the messages collected so far as chunks and forget them (streamed output: memory
+        stays bounded by what is collected between two flushes)."""
+        self.begin()
+        chunk_indexes, counts, t_min, t_max, n = self._write_chunks()
+        self.series = []
+        self._chunk_indexes += chunk_indexes
+        for cid, c in counts.items():
+            self._counts[cid] = self._counts.get(cid, 0) + c
+        if n:
+            self._t_min = t_min if self._t_min is None else min(self._t_min, t_min)
+            self._t_max = t_max if self._t_max is None else max(self._t_max, t_max)
+            self._n_messages += n
+
+    def finish(self) -> None:
+        self.flush()
+        chunk_indexes, counts, n_messages = self._chunk_indexes, self._counts, self._n_messages
+        t_min, t_max = (self._t_min or 0), (self._t_max or 0)
+        attachment_indexes = []
+        for att in self.attachments:
+            data = record_bytes(att)
+            offset = self._write(data)
+            attachment_indexes.append(AttachmentIndex(offset=offset, length=len(data), log_time=att.log_time,
+                                                      create_time=att.create_time, data_size=len(att.data),
+                                                      name=att.name, media_type=att.media_type))
+        metadata_indexes = []
+        for name, values in self.metadata:
+            data = record_bytes(Metadata(name=name, metadata=values))
+            metadata_indexes.append(MetadataIndex(offset=self._write(data), length=len(data), name=name))
+        self._write(record_bytes(DataEnd(data_section_crc=0)))
+
+        summary_start = self._pos
+        statistics = Statistics(message_count=n_messages, schema_count=len(self.schemas),
+                                channel_count=len(self.channels), attachment_count=len(self.attachments),
+                                metadata_count=len(self.metadata), chunk_count=len(chunk_indexes),
+                                message_start_time=t_min, message_end_time=t_max,
+                                channel_message_counts=counts)
+        groups = ((Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.channels), (Opcode.STATISTICS, [statistics]),
+                  (Opcode.CHUNK_INDEX, chunk_indexes), (Opcode.ATTACHMENT_INDEX, attachment_indexes),
+                  (Opcode.METADATA_INDEX, metadata_indexes))
+        summary = bytearray()
+        offsets = []
+        for opcode, records in groups:
+            group = b"".join(record_bytes(r) for r in records)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + len(summary),
+                                         group_length=len(group)))
+            summary += group
+        summary_offset_start = summary_start + len(summary)
+        for offset in offsets:
+            summary += record_bytes(offset)
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
+        self._write(bytes(summary))
+        self._write(record_bytes(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+                                         summary_crc=crc)))
+        self._write(MCAP_MAGIC)
+
+    def _write_chunks(self):
+        """Messages of all series in log-time order (ties: series order, then sample order).
+
+        Each chunk's records are assembled in one uint8 buffer: its 31-byte message heads, then each
+        series' payloads in it (encoded for that chunk, or copied from the input's payload blocks),
+        row by row through strided views (``logs.payloads.scatter_rows``): no Python object per
+        message, and no payload bytes of a whole encoded topic at once."""
+        series = [s for s in self.series if len(s.log_time_ns)]
+        if not series:
+            return [], {}, 0, 0, 0
+        for s in series:
+            if len(s.payloads) != len(s.log_time_ns):
+                raise ValueError(f"channel {s.channel_id}: {len(s.payloads)} payloads for {len(s.log_time_ns)} times")
+        n_per = np.array([len(s.log_time_ns) for s in series], dtype=np.int64)
+        first_row = np.concatenate([[0], np.cumsum(n_per)[:-1]])
+        t = np.concatenate([s.log_time_ns for s in series])
+        if t.min() < 0:
+            raise ConfigError(f"MCAP log_time: expected ns since the epoch >= 0, got {int(t.min())}")
+        order = np.argsort(t, kind="stable")
+        n = len(t)
+        t_sorted = t[order]
+        del t
+        series_of = np.repeat(np.arange(len(series), dtype=np.int32), n_per)[order]
+        sizes = np.concatenate([np.full(len(s.payloads), s.payloads.size, dtype=np.int64)
+                                if isinstance(s.payloads, EncodedTopic) else s.payloads.sizes()
+                                for s in series])[order]
+        end_in_stream = np.cumsum(MESSAGE_HEAD.itemsize + sizes)
+        channel_ids = np.array([s.channel_id for s in series], dtype=np.int64)
+        # input payload blocks: each row's block (numbered over all series) and offset in it
+        buffers: list = []
+        block_of_row, offset_of_row = {}, {}
+        for j, s in enumerate(series):
+            if isinstance(s.payloads, Payloads):
+                blocks = s.payloads.blocks()
+                block_of_row[j] = np.concatenate([np.full(len(b[2]), len(buffers) + k, dtype=np.int64)
+                                                  for k, b in enumerate(blocks)])
+                offset_of_row[j] = np.concatenate([b[1] for b in blocks])
+                buffers += [b[0] for b in blocks]
+        w = MESSAGE_HEAD.itemsize
+        chunk_indexes = []
+        i0 = 0
+        while i0 < n:
+            start0 = int(end_in_stream[i0 - 1]) if i0 else 0
+            i1 = int(np.searchsorted(end_in_stream, start0 + CHUNK_SIZE_BYTES, side="right"))
+            i1 = max(i1, i0 + 1)
+            size = sizes[i0:i1]
+            offsets_in_chunk = end_in_stream[i0:i1] - (w + size) - start0
+            sid = series_of[i0:i1]
+            row = order[i0:i1] - first_row[sid]
+            t_chunk = t_sorted[i0:i1]
+            ch_chunk = channel_ids[sid]
+            head = np.zeros(i1 - i0, dtype=MESSAGE_HEAD)
+            head["opcode"] = Opcode.MESSAGE
+            head["length"] = 22 + size
+            head["channel_id"] = ch_chunk
+            head["log_time"] = t_chunk
+            records = np.empty(int(end_in_stream[i1 - 1]) - start0, dtype=np.uint8)
+            for j in np.unique(sid).tolist():
+                sel = np.nonzero(sid == j)[0]
+                s, r = series[j], row[sel]
+                head["sequence"][sel] = r if s.sequence is None else s.sequence[r]
+                head["publish_time"][sel] = (s.log_time_ns if s.publish_time_ns is None else s.publish_time_ns)[r]
+                if isinstance(s.payloads, EncodedTopic):
+                    scatter_rows(records, offsets_in_chunk[sel] + w, s.payloads.rows(r))
+                    continue
+                blk, src, length = block_of_row[j][r], offset_of_row[j][r], size[sel]
+                groups, inverse = np.unique(blk * (int(length.max()) + 1) + length, return_inverse=True)
+                for g in range(len(groups)):
+                    in_group = np.nonzero(inverse == g)[0]
+                    scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
+                                   rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
+            scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(i1 - i0, w))
+            compressed = zstandard.compress(records)
+            chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
+                          message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
+                          uncompressed_size=len(records))
+            chunk_bytes = record_bytes(chunk)
+            chunk_start = self._write(chunk_bytes)
+            index_offsets = {}
+            index_start = self._pos
+            for cid in np.unique(ch_chunk).tolist():
+                sel = ch_chunk == cid
+                entries = np.zeros(int(sel.sum()), dtype=_INDEX_ENTRY)
+                entries["log_time"] = t_chunk[sel]
+                entries["offset"] = offsets_in_chunk[sel]
+                body = entries.tobytes()
+                index_offsets[cid] = self._write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid,
+                                                             len(body)) + body)
+            chunk_indexes.append(ChunkIndex(message_start_time=chunk.message_start_time,
+                                            message_end_time=chunk.message_end_time, chunk_start_offset=chunk_start,
+                                            chunk_length=len(chunk_bytes), message_index_offsets=index_offsets,
+                                            message_index_length=self._pos - index_start, compression="zstd",
+                                            compressed_size=len(compressed), uncompressed_size=len(records)))
+            i0 = i1
+        counts: dict = {}
+        for s in series:
+            counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)
+        return chunk_indexes, dict(sorted(counts.items())), int(t_sorted[0]), int(t_sorted[-1]), n
+
