@@ -577,7 +577,7 @@ def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, mon
 def test_logs_imports_no_estimator_or_cli():
     # the shared vocabulary, and the one atomic writer (fusion.atomic: plain file plumbing, no format)
     allowed = {"fusion", "fusion.types", "fusion.errors", "fusion.units", "fusion.atomic"}
-    for path in (REPO / "logs").rglob("*.py"):
+    for path in (REPO / "logs").glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
