@@ -3,7 +3,7 @@
 Packages: ``logs`` (file formats), ``factors`` (measurement models), ``fusion`` (field, simulator,
 estimators, CLI). Data flows one way: Measurements -> Estimate (see README, Architecture).
 """
-__version__ = "0.1.0"
+from fusion.version import __version__  # noqa: F401  (fusion.__version__)
 
 __all__ = ["Run", "RunOptions", "estimate", "read_log", "write_fused"]
 

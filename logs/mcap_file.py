@@ -20,15 +20,15 @@ from mcap.opcode import Opcode
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
                           Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
-import fusion
 from fusion.errors import ConfigError
+from fusion.version import __version__
 
 from . import schemas as S
 from .cdr import EncodedTopic
 from .mcap_scan import MCAP_MAGIC, MESSAGE_HEAD
 from .payloads import Payloads, rows_view, scatter_rows
 
-LIBRARY = f"satfusion-logs/{fusion.__version__}"
+LIBRARY = f"satfusion-logs/{__version__}"
 CHUNK_SIZE_BYTES = 1024 * 1024
 
 

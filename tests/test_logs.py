@@ -575,8 +575,9 @@ def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, mon
 
 
 def test_logs_imports_no_estimator_or_cli():
-    # the shared vocabulary, and the one atomic writer (fusion.atomic: plain file plumbing, no format)
-    allowed = {"fusion", "fusion.types", "fusion.errors", "fusion.units", "fusion.atomic"}
+    # the shared vocabulary, and the one atomic writer (fusion.atomic: plain file plumbing, no format); not
+    # the package root `fusion`, whose __init__ reaches fusion.api and so logs/ again (an import cycle)
+    allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version"}
     for path in (REPO / "logs").glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
