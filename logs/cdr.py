@@ -16,7 +16,6 @@ CDR layout (OMG CDR / XCDR1, as rmw_fastrtps and ``mcap_ros2`` write it):
 - fixed arrays (``float64[9]``) are their elements back to back (aligned as the element);
 - an unbounded sequence (``TransformStamped[]``) = uint32 count, then the elements;
 - ``builtin_interfaces/Time`` = int32 sec, uint32 nanosec (we map it to int64 ns since the epoch).
-
 """
 from __future__ import annotations
 

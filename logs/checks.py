@@ -13,7 +13,7 @@ longer than ``GAP_FACTOR`` (5) times the median period, at most ``MAX_GAPS_LISTE
 total in ``<role>_gap_count``.
 
 Values (gyro, magnetometer, accelerometer): a component that is +-inf or beyond
-
+``VALUE_LIMIT`` (1e12, not a measurement in any unit) makes its row NaN, "not measured", as the
 log contract says (counted in ``notes['<role>_invalid']``, and so in ``<role>_nan``); an
 all-zero magnetometer row (a driver's placeholder: the geomagnetic field is never zero) is NaN too
 (``notes['mag_zero']``). Saturation: a gyro axis whose extreme value (per sign) repeats exactly in
@@ -24,7 +24,7 @@ largest such level (None without), and a warning. A ``/truth/attitude`` quaterni
 unit norm (within ``TRUTH_QUAT_NORM_TOL``) is a ``LogError``.
 
 Units gate (raises ``LogUnitsError``, H14): the median magnetometer magnitude must lie in
-
+[1e-6, 1e-3] T (the geomagnetic field is 15-70 uT; the gate leaves room for disturbed or
 uncalibrated sensors and only catches a wrong unit); the 99th percentile of |omega| must be below
 35 rad/s (~2000 deg/s, the largest common MEMS range). ``logs.info`` applies the tighter 15-70 uT
 check as a warning.

@@ -4,7 +4,7 @@ Deterministic: the same input gives the same bytes. Nothing depends on the clock
 log_time = publish_time = header.stamp), the header's library string is fixed (``LIBRARY``),
 metadata records are written in a fixed order, and zstd chunk compression is deterministic for a
 given zstandard version. Messages of all topics are interleaved in log-time order (ties: in the
-order the topics are listed below, then in sample order).
+order the topics were added: ``logs.writer``'s module docstring, then in sample order).
 """
 from __future__ import annotations
 

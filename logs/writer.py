@@ -13,6 +13,7 @@ Topics written by ``write_fused`` (see ``logs/__init__``): ``/fusion/imu``, ``/f
 ``/fusion/gyro_bias_sigma``, ``/fusion/attitude_sigma_ref``, ``/tf`` (reference -> ``body``), and from a
 ``FusedExtras``: ``/fusion/mag_residual``, ``/fusion/attitude_error``, ``/tf`` reference -> ``body_truth``
 (and ``/truth/gyro_bias`` when no input log is copied); a metadata record ``fusion`` (``estimator``,
+``frame``, ``has_omega``). ``fused_messages`` gives the same messages one by one, for the live stream.
 """
 from __future__ import annotations
 
