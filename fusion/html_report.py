@@ -221,7 +221,8 @@ def build_report(fused_path: str, config, *, scan=None, meas=None) -> str:
     ``scan`` / ``meas``: the file's ``scan_mcap`` / ``read_log`` when the caller has them: the file is
     walked once)."""
     from fusion.metrics import summary
-    from logs.reader import read_fused, read_log, scan_mcap
+    from logs.mcap_walk import scan_mcap
+    from logs.reader import read_fused, read_log
     scan = scan_mcap(fused_path) if scan is None else scan
     est = at_epochs(read_fused(fused_path, scan=scan))
     meas = read_log(fused_path, scan=scan) if meas is None else meas

@@ -1,5 +1,5 @@
 """``fusion run --stream``: the fixed-lag smoother over a log replayed from disk in bounded memory
-(``fusion.live.sources.StreamReplay``: ``logs.reader.LogStream``'s parts cut into the live engine's blocks)
+(``fusion.live.sources.StreamReplay``: ``logs.stream.LogStream``'s parts cut into the live engine's blocks)
 at full speed, the estimates written as they come (``run_streamed``).
 
 Why: ``read_log`` holds the whole log (a day at 100 Hz is ~9 million Imu messages, some GB as

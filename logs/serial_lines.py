@@ -1,5 +1,5 @@
 """Line formats of a live serial stream (``fusion live --serial``): one text line -> one gyro + magnetometer
-sample in SI units. Knows nothing about ports or clocks (``fusion/live_serial.py`` does).
+sample in SI units. Knows nothing about ports or clocks (``fusion/live/serial.py`` does).
 
 - ``thesis``: the thesis firmware's printf line, parsed by ``logs.importers.serial.parse_line`` (the same
   regular expression as ``fusion import serial``): the ``Z: f`` printf bug gives a NaN z rate (an error

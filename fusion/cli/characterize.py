@@ -6,7 +6,7 @@ from pathlib import Path
 
 def cmd_characterize(args) -> int:
     from fusion.characterize import characterize, format_characterization
-    from fusion.noise_file import write_noise_file
+    from logs.noise_yaml import write_noise_file
     from fusion.report import emit_json
     from logs.reader import read_log
     meas = read_log(args.log, imu_topic=args.imu_topic, mag_topic=args.mag_topic)

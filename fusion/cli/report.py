@@ -10,7 +10,8 @@ from fusion.errors import ConfigError
 
 def cmd_report(args) -> int:
     from fusion.html_report import write_report
-    from logs.reader import read_log, scan_mcap
+    from logs.mcap_walk import scan_mcap
+    from logs.reader import read_log
     src = Path(args.log)
     out = Path(args.output) if args.output else src.with_suffix(".html")
     if out.resolve() == src.resolve():

@@ -81,7 +81,7 @@ class LogReplay:
 
 
 class StreamReplay:
-    """``fusion.live.LogReplay``'s blocks from a ``logs.reader.LogStream`` (never the whole log)."""
+    """``fusion.live.LogReplay``'s blocks from a ``logs.stream.LogStream`` (never the whole log)."""
 
     is_log = True
 
@@ -184,7 +184,7 @@ class StreamReplay:
 
 def open_stream(log, *, site=None, imu_topic=None, mag_topic=None):
     """(LogStream, its first part, the rest of the parts, a probe Measurements for the configuration)."""
-    from logs.reader import LogStream
+    from logs.stream import LogStream
     stream = LogStream(log, imu_topic=imu_topic, mag_topic=mag_topic, site=site)
     parts = stream.parts()
     first = next(parts, None)
