@@ -26,7 +26,7 @@ from fusion.estimators.graph import GraphBuilder, align, build_problem, prior_gr
 from fusion.estimators.fixed_lag import make_fixed_lag_loop  # noqa: E402
 from fusion.estimators.isam2 import IncrementalGraph  # noqa: E402
 from fusion.estimators.graph import isam2_params  # noqa: E402
-from fusion.simulate.profiles import get_gyro_profile, get_mag_profile  # noqa: E402
+from fusion.sensors import get_gyro_profile, get_mag_profile  # noqa: E402
 from fusion.simulate.scenarios import simulate  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

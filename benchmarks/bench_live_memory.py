@@ -24,7 +24,7 @@ import psutil  # noqa: E402
 
 from fusion import live  # noqa: E402
 from fusion.estimators import config_from_profiles  # noqa: E402
-from fusion.simulate import get_gyro_profile, get_mag_profile  # noqa: E402
+from fusion.sensors import get_gyro_profile, get_mag_profile  # noqa: E402
 
 MIB = 1024.0 * 1024.0
 

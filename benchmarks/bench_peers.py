@@ -929,7 +929,7 @@ def main(argv=None) -> int:
     args.ahrs_slice = min(args.ahrs_slice, args.duration)
 
     from fusion.estimators import config_from_profiles
-    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.sensors import get_gyro_profile, get_mag_profile
     from fusion.simulate.scenarios import simulate
 
     t_start = time.perf_counter()

@@ -43,14 +43,12 @@ import gtsam
 import numpy as np
 
 from factors import gyro
+from fusion.constants import G0_M_S2, REST_RATE_RAD_S, REST_SPREAD_M_S2   # g when the site is not known; VQF rest
 
-G0_M_S2 = 9.80665                   # standard gravity, when the site is not known
 DEFAULT_GATE_M_S2 = 0.3
 DEFAULT_LEVER_M = 0.1               # sensor offset from the rotation centre assumed by the rate gate
 DEFAULT_MAX_RATE_RAD_S = math.sqrt(DEFAULT_GATE_M_S2 / DEFAULT_LEVER_M)
 DEFAULT_SIGMA_RAD = DEFAULT_GATE_M_S2 / G0_M_S2
-REST_SPREAD_M_S2 = 0.5                                  # VQF's restThAcc
-REST_RATE_RAD_S = math.radians(2.0)                     # VQF's restThGyr
 DEFAULT_REST_SIGMA_RAD = 0.05 / G0_M_S2                 # a MEMS accelerometer's residual bias, 0.05 m/s^2
 
 

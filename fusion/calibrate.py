@@ -1,6 +1,6 @@
 """Magnetometer calibration from the log itself: hard-iron offset and soft-iron matrix, attitude-independent.
 
-Model (the simulator's, fusion.simulate.profiles)::
+Model (the simulator's, fusion.simulate.sensor_models, profiles in fusion.sensors)::
 
     b_meas = S b_true + h + noise          S: soft iron (3x3), h: hard iron (T)
     b_cal  = A (b_meas - h),   A = S^-1    (what ``apply_mag_calibration`` computes)
@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.errors import ConfigError
 from fusion.types import Measurements
 
@@ -232,8 +233,6 @@ def save_mag_calibration(path, cal: MagCalibration) -> None:
 # ----------------------------------------------------------------------------- noise from the log itself
 
 REST_WINDOW_S = 0.5
-REST_RATE_RAD_S = math.radians(2.0)      # VQF's rest thresholds (restThGyr 2 deg/s, restThAcc 0.5 m/s^2)
-REST_ACC_M_S2 = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -280,7 +279,7 @@ def real_sensor_noise(meas: Measurements, keyframe_dt_s: float) -> RealSensorNoi
     if meas.accel_body_m_s2 is not None:
         A = meas.accel_body_m_s2[:k * n_win].reshape(k, n_win, 3)
         spread = np.sqrt(np.mean(np.sum((A - A.mean(axis=1, keepdims=True)) ** 2, axis=2), axis=1))
-        rest &= np.isfinite(spread) & (spread < REST_ACC_M_S2)
+        rest &= np.isfinite(spread) & (spread < REST_SPREAD_M_S2)
     if not rest.any():
         raise ConfigError(f"{meas.source or 'log'}: expected rest phases (mean rate < 2 deg/s over {REST_WINDOW_S} s) "
                           f"to measure the gyro noise, got none")

@@ -130,7 +130,7 @@ def run_one(spec: RunSpec) -> dict:
         from fusion.estimators import config_from_profiles, get_estimator
         from fusion.field import default_frame
         from fusion.metrics import accuracy, attitude_error_ref_rad, nees
-        from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+        from fusion.sensors import get_gyro_profile, get_mag_profile
         from fusion.simulate.scenarios import simulate
         meas = simulate(spec.scenario, duration_s=spec.duration_s, seed=spec.seed)
         rate = 1e9 / float(np.median(np.diff(meas.gyro_t_ns)))

@@ -122,7 +122,7 @@ def cmd_info(args) -> int:
 
 
 def _load_profiles(gyro: str, mag: str):
-    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.sensors import get_gyro_profile, get_mag_profile
     return get_gyro_profile(gyro), get_mag_profile(mag)
 
 

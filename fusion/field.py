@@ -17,10 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion import frames, timing
+from fusion.constants import MU_EARTH_M3_S2
 from fusion.errors import ConfigError, FusionError
 from fusion.types import GnssTrack, Measurements, Orbit, Site
-
-MU_EARTH_M3_S2 = 3.986004418e14
 
 
 def _ppigrf():

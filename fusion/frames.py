@@ -16,10 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-WGS84_A_M = 6378137.0
-WGS84_F = 1.0 / 298.257223563
-WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
-WGS84_B_M = WGS84_A_M * (1.0 - WGS84_F)
+from fusion.constants import WGS84_A_M, WGS84_B_M, WGS84_E2
 
 UNIX_EPOCH_JD = 2440587.5
 NS_PER_DAY = 86_400_000_000_000

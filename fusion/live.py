@@ -809,7 +809,7 @@ class LogReplay:
 
 
 class _StreamingGyro:
-    """``fusion.simulate.profiles.gyro_measure``'s model with its state carried across blocks: the
+    """``fusion.simulate.sensor_models.gyro_measure``'s model with its state carried across blocks: the
     bias random walk, the Butterworth low-pass (started at rest on the first sample) and the
     quantiser. Same random draws in the same order (bias, then noise children of ``rng``)."""
 
@@ -831,7 +831,7 @@ class _StreamingGyro:
     def measure(self, t_ns: np.ndarray, omega_true_body_rad_s: np.ndarray):
         from scipy import signal
 
-        from fusion.simulate.profiles import _digitise
+        from fusion.simulate.sensor_models import _digitise
         p, n = self.p, len(t_ns)
         if self.last_t_ns is None:
             dt_s = np.diff(t_ns) * 1e-9
@@ -898,7 +898,7 @@ class OrbitStream:
     def blocks(self) -> Iterator[Block]:
         from fusion import field
         from fusion.simulate import dynamics as dyn
-        from fusion.simulate.profiles import mag_measure
+        from fusion.simulate.sensor_models import mag_measure
         from fusion.simulate.scenarios import CUBESAT_3U, ORBIT_KNOT_STEP_S
         cfg, tle, start = self.cfg, self.cfg.tle, self.cfg.start_t_ns
         q, w = self._q0, self._w0

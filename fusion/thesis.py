@@ -380,9 +380,10 @@ def _residual_drift(est, meas, u_body: np.ndarray) -> dict:
 
 
 def _static_experiments(seed: int, drift_s: float, progress) -> tuple[dict, dict]:
-    from fusion.estimators.base import config_from_profiles, get_estimator
+    from fusion.estimators.base import config_from_profiles
+    from fusion.estimators.registry import get_estimator
     from fusion.field import reference_field_T
-    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.sensors import get_gyro_profile, get_mag_profile
     from fusion.simulate.scenarios import simulate
 
     gp, mp = get_gyro_profile(GYRO_PROFILE), get_mag_profile(MAG_PROFILE)
@@ -497,11 +498,12 @@ def _static_experiments(seed: int, drift_s: float, progress) -> tuple[dict, dict
 
 
 def _turn_experiments(seed: int, progress) -> tuple[dict, dict]:
-    from fusion.estimators.base import config_from_profiles, get_estimator
+    from fusion.estimators.base import config_from_profiles
+    from fusion.estimators.registry import get_estimator
     from fusion.field import reference_field_T
     from fusion.frames import quat_wxyz_to_rotation
     from fusion.metrics import attitude_error_ref_rad, truth_attitude_at
-    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.sensors import get_gyro_profile, get_mag_profile
     from fusion.simulate.scenarios import simulate
 
     gp, mp = get_gyro_profile(GYRO_PROFILE), get_mag_profile(MAG_PROFILE)

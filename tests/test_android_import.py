@@ -164,7 +164,7 @@ def test_real_truth_rotation_matches_gyro_over_1s(name):
 def test_real_cli_import_round_trip(tmp_path):
     """The command writes the contract: /imu, /mag with their own stamps, /truth/attitude in 'enu', the site
     and date, a sensor_profile that is not one of ours, the OS bias as a reference; the input is unchanged."""
-    from fusion.simulate.profiles import GYRO_PROFILES, MAG_PROFILES
+    from fusion.sensors import GYRO_PROFILES, MAG_PROFILES
     name = TRIALS[0]
     folder = _trial_dir(name)
     before = _sha_folder(folder)

@@ -11,7 +11,7 @@ import pytest
 
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.metrics import BIAS_DRIFT_SIGMA_WARN, bias_consistency, summary
-from fusion.simulate.profiles import HMC5883L, MPU6050
+from fusion.sensors import HMC5883L, MPU6050
 from fusion.simulate.scenarios import simulate
 
 

@@ -17,7 +17,7 @@ from fusion.bounds import BoundError, bound_at_truth, posterior_crlb, run_transi
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.field import default_frame
 from fusion.metrics import SETTLE_FRACTION, attitude_error_ref_rad
-from fusion.simulate.profiles import HMC5883L, MPU6050
+from fusion.sensors import HMC5883L, MPU6050
 from fusion.simulate.scenarios import simulate
 from fusion.units import DEG2RAD
 

@@ -21,7 +21,7 @@ from fusion.estimators import EstimatorConfig, get_estimator
 from fusion.estimators.graph import build_problem, with_declination
 from fusion.importcli import add_parsers, apply_run_options, run_config_overrides
 from fusion.simulate import simulate
-from fusion.simulate.profiles import HMC5883L
+from fusion.sensors import HMC5883L
 from logs.writer import write_log
 from tests.factor_check import analytic_whitened_jacobian, numerical_whitened_jacobian
 

@@ -13,7 +13,7 @@ from fusion.errors import ConfigError
 from fusion.estimators.base import EstimatorConfig
 from fusion.noise_file import NoiseModel, read_noise_file, write_noise_file, write_noise_model
 from fusion.simulate import simulate
-from fusion.simulate.profiles import HMC5883L, MPU6050
+from fusion.sensors import HMC5883L, MPU6050
 from fusion.types import Measurements
 from fusion.units import DEG_H_PER_RAD_S, RAD_S_PER_DEG_H
 

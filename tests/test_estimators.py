@@ -16,7 +16,7 @@ from fusion import frames
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.field import default_frame
 from fusion.metrics import accuracy, attitude_error_ref_rad, chi2_band_of_mean, nees, summary
-from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+from fusion.sensors import get_gyro_profile, get_mag_profile
 from fusion.simulate.scenarios import simulate
 from fusion.units import DEG2RAD, DEG_H_PER_RAD_S, RAD2DEG
 
@@ -191,7 +191,7 @@ def test_lab_static_mag_only_reports_rotation_about_field_unobservable():
 
 
 def test_hard_iron_state_recovers_offset_and_attitude():
-    from fusion.simulate.profiles import get_mag_profile as gm
+    from fusion.sensors import get_mag_profile as gm
     h_true_T = np.array([2e-6, -1e-6, 1.5e-6])          # a few uT: a small satellite's own field
     mp = dataclasses.replace(gm("hmc5883l"), hard_iron_T=h_true_T)
     meas = simulate("orbit", duration_s=600.0, seed=4, mag_profile=mp)

@@ -498,7 +498,7 @@ def test_quantised_gyro_without_clipping_is_not_flagged(tmp_path):
 
 
 def test_simulated_8bit_gyro_saturation_is_seen_by_the_reader(tmp_path):
-    from fusion.simulate.profiles import MPU6050
+    from fusion.sensors import MPU6050
     from fusion.simulate.scenarios import simulate
     prof = dataclasses.replace(MPU6050, name="8bit", bits=8)          # clips at 127 counts = 0.97 deg/s
     meas = simulate("lab-turn", seed=5, gyro_profile=prof)

@@ -15,8 +15,8 @@ from fusion.errors import ConfigError
 from fusion.simulate import scenario_metadata, simulate
 from fusion.simulate import building
 from fusion.simulate import handheld as hh
-from fusion.simulate.profiles import (AK09911, BMI160, FOG_TACTICAL, GYRO_PROFILES, MAG_PROFILES, MEMS_NODLPF,
-                                      gyro_measure, mag_measure)
+from fusion.sensors import AK09911, BMI160, FOG_TACTICAL, GYRO_PROFILES, MAG_PROFILES, MEMS_NODLPF
+from fusion.simulate.sensor_models import gyro_measure, mag_measure
 from fusion.units import DEG2RAD
 from logs import log_info, read_log
 

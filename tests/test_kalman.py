@@ -24,7 +24,7 @@ from fusion.estimators.thesis_kf import (ThesisKFConfig, kalman_filter, rts_smoo
                                          thesis_transition)
 from fusion.frames import quat_wxyz_to_rotation
 from fusion.metrics import UNOBSERVABLE_SIGMA_DEG, attitude_error_ref_rad, nees, truth_bias_at
-from fusion.simulate.profiles import MPU6050, get_gyro_profile, get_mag_profile
+from fusion.sensors import MPU6050, get_gyro_profile, get_mag_profile
 from fusion.simulate.scenarios import simulate
 from fusion.units import DEG2RAD, DEG_H_PER_RAD_S, RAD2DEG, RAD_S_PER_DEG_H
 

@@ -28,7 +28,8 @@ from fusion.estimators import config_from_profiles, get_estimator
 from fusion.field import default_frame
 from fusion.frames import quat_wxyz_to_rotation
 from fusion.metrics import attitude_error_ref_rad
-from fusion.simulate import get_gyro_profile, get_mag_profile, simulate
+from fusion.sensors import get_gyro_profile, get_mag_profile
+from fusion.simulate import simulate
 from logs.reader import read_fused
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,7 +9,7 @@ import pytest
 from fusion.estimators import config_from_profiles, get_estimator
 from fusion.estimators import mekf as mekf_mod
 from fusion.metrics import attitude_error_ref_rad
-from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+from fusion.sensors import get_gyro_profile, get_mag_profile
 from fusion.simulate.scenarios import simulate
 
 

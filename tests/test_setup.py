@@ -11,7 +11,7 @@ import pytest
 from fusion.errors import ConfigError
 from fusion.estimators import config_from_profiles, noise_id
 from fusion.estimators.setup import RunOptions, resolve
-from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+from fusion.sensors import get_gyro_profile, get_mag_profile
 from fusion.simulate.scenarios import simulate
 
 SEED = 5

@@ -10,11 +10,12 @@ from scipy.spatial.transform import Rotation
 
 from fusion import field, frames
 from fusion.errors import ConfigError
-from fusion.simulate import (DEFAULT_START_T_NS, GYRO_PROFILES, MAG_PROFILES, SCENARIOS, get_gyro_profile,
-                             get_mag_profile, scenario_metadata, simulate)
+from fusion.sensors import GYRO_PROFILES, MAG_PROFILES, get_gyro_profile, get_mag_profile
+from fusion.simulate import DEFAULT_START_T_NS, SCENARIOS, scenario_metadata, simulate
+from fusion.constants import normal_gravity_m_s2
 from fusion.simulate import dynamics as dyn
 from fusion.simulate import scenarios as scn
-from fusion.simulate.profiles import HMC5883L, MPU6050
+from fusion.sensors import HMC5883L, MPU6050
 from fusion.types import Measurements, Site
 from fusion.units import DEG2RAD, RAD_S_PER_DEG_H
 
@@ -229,7 +230,7 @@ def test_lab_static_at_rest_in_the_site_field():
     np.testing.assert_allclose(m.truth.b_ref_T[[0, -1]], b_igrf_T, rtol=0, atol=1e-12)
     # level: accelerometer averages to the reaction to gravity [0, 0, -g] (noise 0.039 m/s^2/sqrt(Hz)
     # through the 5 Hz filter: mean of 12000 samples std < 1e-3 m/s^2; 5e-3 bound)
-    g = dyn.normal_gravity_m_s2(s.lat_deg, s.alt_m)
+    g = normal_gravity_m_s2(s.lat_deg, s.alt_m)
     assert g == pytest.approx(9.7791, abs=2e-4)                    # Mexico City normal gravity
     np.testing.assert_allclose(m.accel_body_m_s2.mean(axis=0), [0.0, 0.0, -g], atol=5e-3)
     # the gyro averages to the truth bias: noise 0.012 deg/s per (filtered) sample, mean of 12000 with

@@ -1,6 +1,6 @@
 """One interface for every estimator: ``estimate(meas, config) -> Estimate`` (DESIGN).
 
-``EstimatorConfig`` holds the noise model (SI units) and solver settings; ``config_from_profiles``
+The estimators by name are ``fusion.estimators.registry``. ``EstimatorConfig`` holds the noise model (SI units) and solver settings; ``config_from_profiles``
 fills the noise model from the sensor profiles a log names (or the user chooses).
 """
 from __future__ import annotations
@@ -12,11 +12,9 @@ import numpy as np
 from dataclasses import dataclass
 from typing import Callable, Optional
 
+from fusion.constants import G0_M_S2
 from fusion.errors import ConfigError
 from fusion.units import DEG2RAD
-
-ESTIMATOR_NAMES = ("isam2", "fixed-lag", "batch", "mekf", "thesis-kf")
-
 
 @dataclass(frozen=True)
 class EstimatorConfig:
@@ -60,10 +58,10 @@ class EstimatorConfig:
     smoothed_covariance: bool = True                              # marginals of the smoothed trajectory
     gravity: bool = True                                          # accelerometer gravity-direction aid (factors/gravity.py):
                                                                   # used only with an accelerometer and frame ned/enu
-    gravity_sigma_rad: float = 0.3 / 9.80665                      # per keyframe: a gated 0.3 m/s^2 horizontal accel = 1.75 deg
+    gravity_sigma_rad: float = 0.3 / G0_M_S2                      # per keyframe: a gated 0.3 m/s^2 horizontal accel = 1.75 deg
     gravity_gate_m_s2: float = 0.3                                # use an interval when | |f_mean| - g | < gate
     gravity_max_rate_rad_s: float = math.sqrt(0.3 / 0.1)          # ... and mean rate below: omega^2 * 0.1 m lever = gate
-    gravity_rest_sigma_rad: float = 0.05 / 9.80665                # windows at rest (VQF's thresholds): accel bias / g
+    gravity_rest_sigma_rad: float = 0.05 / G0_M_S2                # windows at rest (VQF's thresholds): accel bias / g
     declination_deg: Optional[float] = None                       # ned/enu: rotate the IGRF field about the vertical to
                                                                   # this declination (0: magnetic-north frame); None: IGRF's
     heading_reference_sigma_rad: float = 0.0                      # ground, local field: how far north may be off (the local
@@ -120,7 +118,7 @@ class EstimatorConfig:
 
 
 def config_from_profiles(gyro_profile, mag_profile, gyro_rate_hz: float = 100.0, **overrides) -> EstimatorConfig:
-    """Noise model from the simulator's sensor profiles (fusion.simulate.profiles) plus overrides.
+    """Noise model from the sensor profiles (fusion.sensors) plus overrides.
 
     The gyro's low-pass delays the rate it reports (45 ms for the MPU6050's 5 Hz DLPF model): left in,
     a 4 deg/s tumble puts the gyro chain 0.2 deg behind the magnetometer and the NEES far above 3, so
@@ -128,7 +126,7 @@ def config_from_profiles(gyro_profile, mag_profile, gyro_rate_hz: float = 100.0,
 
     Profiles whose noise is zero (``ideal``) get small positive floors so the graph stays well posed.
     """
-    from fusion.simulate.profiles import lowpass_delay_s
+    from fusion.sensors import lowpass_delay_s
     kw = dict(
         # + half a sample: each sample is held over the interval around its stamp (midpoint rule), not the
         # one after it; at the thesis's 20 Hz and a 24 deg/s turn the start-of-interval hold is 0.6 deg late
@@ -145,26 +143,6 @@ def config_from_profiles(gyro_profile, mag_profile, gyro_rate_hz: float = 100.0,
 
 
 ProgressFn = Optional[Callable[[int, int], None]]
-
-
-def get_estimator(name: str):
-    """The estimate function of a named estimator: f(meas, config, progress=None) -> Estimate."""
-    if name == "isam2":
-        from fusion.estimators.isam2 import estimate_isam2
-        return estimate_isam2
-    if name == "fixed-lag":
-        from fusion.estimators.fixed_lag import estimate_fixed_lag
-        return estimate_fixed_lag
-    if name == "batch":
-        from fusion.estimators.batch import estimate_batch
-        return estimate_batch
-    if name == "mekf":
-        from fusion.estimators.mekf import estimate_mekf
-        return estimate_mekf
-    if name == "thesis-kf":
-        from fusion.estimators.thesis_kf import estimate_thesis_kf
-        return estimate_thesis_kf
-    raise ConfigError(f"estimator: expected one of {', '.join(ESTIMATOR_NAMES)}, got {name!r}")
 
 
 def with_heading_reference_sigma(est, config: EstimatorConfig):

@@ -317,7 +317,7 @@ def magnitude_warnings(source: str, b_body_T: np.ndarray, b_ref_T: np.ndarray) -
 
 def local_gravity_m_s2(meas: Measurements) -> float:
     """WGS-84 normal gravity at the site (or the GNSS track's median position); standard gravity without one."""
-    from fusion.simulate.dynamics import normal_gravity_m_s2
+    from fusion.constants import normal_gravity_m_s2
     if meas.gnss is not None and len(meas.gnss.t_ns):
         return normal_gravity_m_s2(float(np.median(meas.gnss.lat_deg)), float(np.median(meas.gnss.alt_m)))
     if meas.site is not None:

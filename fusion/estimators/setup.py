@@ -95,7 +95,7 @@ def _rate_hz(meas: Measurements) -> float:
 
 def _profile_names(meas: Measurements, options: RunOptions):
     """(gyro, mag, warnings): the profiles to use, None for a role the data must decide."""
-    from fusion.simulate.profiles import GYRO_PROFILES, MAG_PROFILES
+    from fusion.sensors import GYRO_PROFILES, MAG_PROFILES
     warns = []
     out = []
     for role, given, known in (("gyro", options.gyro_profile, GYRO_PROFILES), ("mag", options.mag_profile, MAG_PROFILES)):
@@ -119,7 +119,7 @@ def _profile_names(meas: Measurements, options: RunOptions):
 def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
     """The configuration for ``meas`` (module docstring); pure: the measurements are not changed."""
     from fusion.field import default_frame
-    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.sensors import get_gyro_profile, get_mag_profile
     gyro_name, mag_name, warns = _profile_names(meas, options)
     frame = options.frame or default_frame(meas)
     rate = _rate_hz(meas)
@@ -151,7 +151,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         src = None
     if nm is not None:
         gp = nm.apply_to_gyro_profile(gp)
-    from fusion.simulate.profiles import lowpass_delay_s
+    from fusion.sensors import lowpass_delay_s
     if gyro_name is not None:
         delay = lowpass_delay_s(gp, rate) + 0.5 / rate
         rows.append(ModelNumber("gyro_delay", delay * 1e3, "ms", f"{src}: its low-pass at {rate:.0f} Hz + half a sample"))
@@ -267,7 +267,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
 
 
 def _has_rest(meas: Measurements) -> bool:
-    from fusion.calibrate import REST_RATE_RAD_S
+    from fusion.constants import REST_RATE_RAD_S
     w = np.linalg.norm(meas.omega_body_rad_s, axis=1)
     return bool(np.any(w < REST_RATE_RAD_S))
 

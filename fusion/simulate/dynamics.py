@@ -3,7 +3,7 @@
 Every trajectory here answers two questions at any float time ``t_s`` (seconds since the scenario's
 first sample): ``q_ref_body_wxyz(t_s)`` (N, 4) (Hamilton, scalar first, body -> reference, unit norm)
 and ``omega_body_rad_s(t_s)`` (N, 3), the body rate relative to the reference frame, in body axes.
-Sensor errors are added elsewhere (``fusion.simulate.profiles``).
+Sensor errors are added elsewhere (``fusion.simulate.sensor_models``).
 
 Rigid body (Wertz, *Spacecraft Attitude Determination and Control*, sec. 16.1; Markley & Crassidis,
 *Fundamentals of Spacecraft Attitude Determination and Control*, eqs. 3.20 and 3.81):
@@ -31,18 +31,9 @@ from typing import Callable, Optional, Protocol
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from fusion.constants import MU_EARTH_M3_S2, OMEGA_EARTH_RAD_S
 from fusion.errors import ConfigError, FusionError
-
-MU_EARTH_M3_S2 = 3.986004418e14            # WGS-84 GM (same value as fusion.field)
-OMEGA_EARTH_RAD_S = 7.292115e-5            # WGS-84 Earth rotation rate (15.04 deg/h)
-
-# WGS-84 normal gravity (NIMA TR8350.2, eq. 4-1 and 4-3)
-_GAMMA_E_M_S2 = 9.7803253359
-_SOMIGLIANA_K = 0.00193185265241
-_WGS84_E2 = 6.69437999014e-3
-_WGS84_A_M = 6378137.0
-_WGS84_F = 1.0 / 298.257223563
-_WGS84_M = 0.00344978650684                # omega^2 a^2 b / GM
+from fusion.sensors import readonly_array
 
 
 # ----------------------------------------------------------------------------- quaternion helpers
@@ -112,18 +103,8 @@ def _rotmat_scalar(q: np.ndarray) -> np.ndarray:
                      [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)]])
 
 
-# ----------------------------------------------------------------------------- gravity and Earth rate
-
-def normal_gravity_m_s2(lat_deg: float, alt_m: float) -> float:
-    """WGS-84 normal gravity magnitude (Somigliana, with the 2nd-order height correction), m/s^2.
-
-    Mexico City (19.43 N, 2240 m): 9.7794 m/s^2.
-    """
-    s2 = math.sin(math.radians(lat_deg)) ** 2
-    gamma = _GAMMA_E_M_S2 * (1.0 + _SOMIGLIANA_K * s2) / math.sqrt(1.0 - _WGS84_E2 * s2)
-    h = alt_m / _WGS84_A_M
-    return gamma * (1.0 - 2.0 * h * (1.0 + _WGS84_F + _WGS84_M - 2.0 * _WGS84_F * s2) + 3.0 * h * h)
-
+# ----------------------------------------------------------------------------- Earth rate
+# (normal gravity: fusion.constants.normal_gravity_m_s2)
 
 def earth_rate_ned_rad_s(lat_deg: float) -> np.ndarray:
     """Earth's rotation rate resolved in the local NED frame: Omega [cos(lat), 0, -sin(lat)]."""
@@ -133,16 +114,6 @@ def earth_rate_ned_rad_s(lat_deg: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- bodies and torques
 
-def _as_readonly(x, shape, name) -> np.ndarray:
-    a = np.array(x, dtype=float)
-    if a.shape != shape:
-        raise ConfigError(f"{name}: expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name}: expected finite values, got {a.tolist()}")
-    a.setflags(write=False)
-    return a
-
-
 @dataclass(frozen=True, eq=False)
 class RigidBody:
     """Mass properties of a rigid body about its centre of rotation, body axes."""
@@ -151,7 +122,7 @@ class RigidBody:
     mass_kg: float = 1.0
 
     def __post_init__(self):
-        inertia = _as_readonly(self.inertia_body_kg_m2, (3, 3), "inertia_body_kg_m2")
+        inertia = readonly_array(self.inertia_body_kg_m2, (3, 3), "inertia_body_kg_m2")
         if not np.allclose(inertia, inertia.T, rtol=0.0, atol=1e-12 * np.abs(inertia).max()):
             raise ConfigError(f"inertia_body_kg_m2: expected a symmetric matrix, got {inertia.tolist()}")
         eig = np.linalg.eigvalsh(inertia)

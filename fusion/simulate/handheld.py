@@ -37,7 +37,7 @@ acceleration is analytic):
 The accelerometer senses f_body = R_enu_body^T (a_enu + [0, 0, g]).
 
 The building's field along the walk is ``fusion.simulate.building``; the phone's irregular clock is
-``fusion.simulate.profiles.irregular_times_ns``.
+``fusion.simulate.sensor_models.irregular_times_ns``.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Scenarios: truth trajectories (``dynamics``) + sensor models (``profiles``) -> ``Measurements``.
+"""Scenarios: truth trajectories (``dynamics``) + sensor models (``sensor_models``) -> ``Measurements``.
 
 ``simulate(scenario, ...)`` returns a ``fusion.types.Measurements`` with ``truth`` filled. Scenarios:
 
@@ -60,12 +60,12 @@ import numpy as np
 
 from fusion import field, frames
 from fusion.errors import ConfigError
+from fusion.constants import normal_gravity_m_s2
 from fusion.simulate import dynamics as dyn
 from fusion.simulate import building
 from fusion.simulate import handheld as hh
-from fusion.simulate.profiles import (GyroProfile, MagProfile, accel_measure, get_gyro_profile,
-                                      get_mag_profile, gyro_measure, irregular_times_ns, lowpass_delay_s,
-                                      mag_measure)
+from fusion.sensors import GyroProfile, MagProfile, get_gyro_profile, get_mag_profile, lowpass_delay_s
+from fusion.simulate.sensor_models import accel_measure, gyro_measure, irregular_times_ns, mag_measure
 from fusion.types import GnssTrack, Measurements, Orbit, Site, Truth
 from fusion.units import DEG2RAD, NS_PER_S
 
@@ -374,7 +374,7 @@ def run_scenario(cfg: ScenarioConfig) -> Measurements:
         elif t_end_s <= LAB_TURN_REST_BEFORE_S:
             traj = dyn.ConstantAttitude(q0)
         else:
-            g_ned = np.array([0.0, 0.0, dyn.normal_gravity_m_s2(site.lat_deg, site.alt_m)])
+            g_ned = np.array([0.0, 0.0, normal_gravity_m_s2(site.lat_deg, site.alt_m)])
             torque = dyn.PendulumTorque(AIR_BEARING_TABLE.mass_kg, AIR_BEARING_R_CM_BODY_M, g_ned)
             w_release = np.array([0.0, 0.0, LAB_TURN_YAW_CHANGE_DEG * DEG2RAD / LAB_TURN_DURATION_S])
             traj = dyn.propagate_rigid_body(AIR_BEARING_TABLE, q0, w_release, t_end_s, torque=torque,
@@ -391,7 +391,7 @@ def run_scenario(cfg: ScenarioConfig) -> Measurements:
             return _rotate_into_body(q, np.broadcast_to(omega_ie_ned, (len(t_ns), 3)))
 
         # the IMU sits at the bearing's centre of rotation: it feels only the reaction to gravity
-        g = dyn.normal_gravity_m_s2(site.lat_deg, site.alt_m)
+        g = normal_gravity_m_s2(site.lat_deg, site.alt_m)
         q_at_gyro = traj.q_ref_body_wxyz(ts(gyro_t))
         f_body = _rotate_into_body(q_at_gyro, np.broadcast_to([0.0, 0.0, -g], (len(gyro_t), 3)))
         accel = accel_measure(cfg.gyro_profile, gyro_t, f_body, rngs.accel)
@@ -456,7 +456,7 @@ def _run_handheld(cfg: ScenarioConfig, rngs: _Streams) -> Measurements:
     traj = hh.HandheldTrajectory(cfg.phases, max(t_end_s, 1e-3), rng_motion.uniform(0.0, 2.0 * np.pi),
                                  rng_motion.uniform(0.0, 2.0 * np.pi, 10))
     site = cfg.site
-    g = dyn.normal_gravity_m_s2(site.lat_deg, site.alt_m)
+    g = normal_gravity_m_s2(site.lat_deg, site.alt_m)
     omega_ie_enu = frames.R_ENU_NED @ dyn.earth_rate_ned_rad_s(site.lat_deg)
 
     def sensed_extra(q):

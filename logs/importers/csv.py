@@ -28,6 +28,7 @@ from typing import Optional
 
 import numpy as np
 
+from fusion.constants import G0_M_S2
 from fusion.errors import ConfigError, LogError
 from fusion.types import Measurements, Site
 
@@ -35,7 +36,6 @@ from . import Imported, check_imported, format_utc, parse_utc_ns
 
 DEFAULT_START_UTC = "2026-06-01T00:00:00Z"
 UNIX_2000_S = 946_684_800.0
-G0_M_S2 = 9.80665
 UNITS: dict[str, dict[str, float]] = {
     "time": {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9},
     "rate": {"rad/s": 1.0, "deg/s": math.pi / 180.0, "mrad/s": 1e-3},

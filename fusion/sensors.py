@@ -1,32 +1,15 @@
-"""Sensor profiles (frozen dataclasses, SI units, datasheet sources beside each value) and the sensor
-models that turn truth into measurements (the GTSAM ``ScenarioRunner`` half of H8).
+"""Sensor profiles: what a gyro (with its accelerometer) and a magnetometer are, from their datasheets
+(frozen dataclasses, SI units, the source beside each value), the catalog of named profiles, and the
+gyro low-pass's group delay.
 
-Gyro model, at the gyro sample times t_k (constant rate f = 1 / dt):
+The simulator (``fusion.simulate.sensor_models``) turns truth into measurements with these profiles;
+the estimators (``fusion.estimators``) take their noise model and gyro delay from them. Both import
+this module and it imports neither (issue 15: the estimators never import the simulator).
 
-    bias_k      = bias_0 + sum_{j <= k} sigma_rw sqrt(dt_j) n_j        (rate random walk)
-    raw_k       = omega_true_k + bias_k + noise_density sqrt(f) m_k     (white rate noise)
-    filtered    = lowpass(raw)       Butterworth, order ``lowpass_order`` at ``lowpass_hz``, started at
-                                     rest on raw_0 (no start-up transient)
-    omega_meas  = lsb round(filtered / lsb), clipped to the signed ``bits`` range  (if ``quantize``)
-                  otherwise clipped to +-``range_rad_s``
-
-bias_0 = turn_on_bias_body_rad_s + turn_on_bias_sigma_rad_s * N(0, I3). n, m ~ N(0, I3), independent.
-
-The low-pass acts on the true rate too: it delays it by the filter's group delay (2nd-order
-Butterworth at 5 Hz: 45 ms at DC; the MPU6050 datasheet quotes 19.0 ms for DLPF_CFG = 6, whose internal
-design is not published). The delay is returned, and ``simulate`` records it in
-``Measurements.notes['gyro_lowpass_delay_s']``. The filter has unit DC gain, so the angle random walk
-(the low-frequency noise density) and the bias are unchanged; only the per-sample noise std falls (to
-noise_density * sqrt(equivalent noise bandwidth), ~0.012 deg/s for the 5 Hz filter).
-
-Magnetometer model (HMC5883L-like), at the magnetometer times:
-
-    b_meas = soft_iron @ b_true_body + hard_iron + noise_sigma * N(0, I3),  b_true_body = R_ref_body^T b_ref
-    then lsb round(b_meas / lsb) clipped to the signed ``bits`` range (if ``quantize``), else +-range_T.
-
-A phone's clock (``irregular_times_ns``): sample k at round(start + k / rate + jitter_k), jitter ~
-N(0, (f / rate)^2) clipped to +-0.4 / rate, each sample dropped with a small probability: the stamps are the
-true sampling instants (strictly increasing), irregular, with occasional gaps.
+The low-pass delays the rate a gyro reports by the filter's DC group delay (2nd-order Butterworth at
+5 Hz: 45 ms; the MPU6050 datasheet quotes 19.0 ms for DLPF_CFG = 6, whose internal design is not
+published): ``lowpass_design`` is the one filter the simulator applies and ``lowpass_delay_s`` the delay
+the estimators remove from the gyro stamps.
 """
 from __future__ import annotations
 
@@ -37,15 +20,20 @@ from typing import Optional
 import numpy as np
 from scipy import signal
 
+from fusion.constants import G0_M_S2
 from fusion.errors import ConfigError
 from fusion.units import DEG2RAD, RAD_S_PER_DEG_H, T_PER_GAUSS
 
-G0_M_S2 = 9.80665                      # standard gravity (for the accelerometer's "ug" datasheet unit)
 
-
-def _readonly(x, shape, name) -> np.ndarray:
-    from fusion.simulate.dynamics import _as_readonly     # one checked read-only array helper
-    return _as_readonly(x, shape, name)
+def readonly_array(x, shape, name) -> np.ndarray:
+    """``x`` as a read-only float array of ``shape`` with finite values (ConfigError otherwise)."""
+    a = np.array(x, dtype=float)
+    if a.shape != shape:
+        raise ConfigError(f"{name}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"{name}: expected finite values, got {a.tolist()}")
+    a.setflags(write=False)
+    return a
 
 
 def _check_nonneg(profile, names):
@@ -75,7 +63,7 @@ class GyroProfile:
 
     def __post_init__(self):
         object.__setattr__(self, "turn_on_bias_body_rad_s",
-                           _readonly(self.turn_on_bias_body_rad_s, (3,), "turn_on_bias_body_rad_s"))
+                           readonly_array(self.turn_on_bias_body_rad_s, (3,), "turn_on_bias_body_rad_s"))
         _check_nonneg(self, ("noise_density_rad_s_sqrt_hz", "bias_rw_rad_s2_sqrt_hz",
                              "turn_on_bias_sigma_rad_s", "bias_prior_sigma_rad_s",
                              "accel_noise_density_m_s2_sqrt_hz"))
@@ -111,8 +99,8 @@ class MagProfile:
     soft_iron: np.ndarray = field(default_factory=lambda: np.eye(3))       # (3, 3) scale/misalignment
 
     def __post_init__(self):
-        object.__setattr__(self, "hard_iron_T", _readonly(self.hard_iron_T, (3,), "hard_iron_T"))
-        object.__setattr__(self, "soft_iron", _readonly(self.soft_iron, (3, 3), "soft_iron"))
+        object.__setattr__(self, "hard_iron_T", readonly_array(self.hard_iron_T, (3,), "hard_iron_T"))
+        object.__setattr__(self, "soft_iron", readonly_array(self.soft_iron, (3, 3), "soft_iron"))
         _check_nonneg(self, ("noise_sigma_T",))
         if not self.range_T > 0.0:
             raise ConfigError(f"mag profile {self.name!r}: range_T must be > 0, got {self.range_T!r}")
@@ -328,38 +316,17 @@ def get_mag_profile(name) -> MagProfile:
                           f"or pass a MagProfile") from None
 
 
-# ----------------------------------------------------------------------------- sensor models
+# ----------------------------------------------------------------------------- the gyro's low-pass
 
-@dataclass(frozen=True, eq=False)
-class GyroOutput:
-    omega_body_rad_s: np.ndarray          # (N, 3) measured
-    bias_body_rad_s: np.ndarray           # (N, 3) true bias at the gyro times (before the low-pass)
-    n_saturated: int                      # clipped sample-axis values
-    lowpass_delay_s: float                # DC group delay of the low-pass (0 without one)
+def lowpass_design(cutoff_hz: float, order: int, rate_hz: float):
+    """Butterworth (b, a) of a low-pass at ``cutoff_hz`` (``order``) sampled at ``rate_hz``."""
+    return signal.butter(int(order), cutoff_hz, btype="low", fs=rate_hz)
 
 
-def _rate_hz(t_ns: np.ndarray, what: str) -> float:
-    if len(t_ns) < 2:
-        raise ConfigError(f"{what}: expected at least 2 samples, got {len(t_ns)}")
-    dt_ns = np.diff(t_ns)
-    if np.any(dt_ns <= 0):
-        raise ConfigError(f"{what}: expected strictly increasing times")
-    return 1e9 / float(np.median(dt_ns))
-
-
-def _lowpass(x: np.ndarray, cutoff_hz: Optional[float], order: int, rate_hz: float, who: str):
-    """Butterworth low-pass along axis 0, started in steady state at x[0]; returns (y, delay_s)."""
-    if cutoff_hz is None:
-        return x, 0.0
-    if not cutoff_hz < 0.45 * rate_hz:
-        raise ConfigError(f"{who}: low-pass at {cutoff_hz} Hz needs a sample rate above "
-                          f"{cutoff_hz / 0.45:.3g} Hz, got {rate_hz:.6g} Hz; raise the rate or use a profile "
-                          f"with lowpass_hz=None")
-    b, a = signal.butter(int(order), cutoff_hz, btype="low", fs=rate_hz)
-    zi = signal.lfilter_zi(b, a)[:, None] * x[0][None, :]
-    y, _ = signal.lfilter(b, a, x, axis=0, zi=zi)
+def dc_group_delay_s(b, a, rate_hz: float) -> float:
+    """A digital filter's group delay at DC, in seconds."""
     _, gd_samples = signal.group_delay((b, a), w=[1e-9 * rate_hz], fs=rate_hz)
-    return y, float(gd_samples[0]) / rate_hz
+    return float(gd_samples[0]) / rate_hz
 
 
 def lowpass_delay_s(profile: "GyroProfile", rate_hz: float) -> float:
@@ -367,88 +334,5 @@ def lowpass_delay_s(profile: "GyroProfile", rate_hz: float) -> float:
     estimator subtracts from the gyro stamps so that the integrated rate lines up with the magnetometer."""
     if profile.lowpass_hz is None or not profile.lowpass_hz < 0.45 * rate_hz:
         return 0.0
-    b, a = signal.butter(int(profile.lowpass_order), profile.lowpass_hz, btype="low", fs=rate_hz)
-    _, gd_samples = signal.group_delay((b, a), w=[1e-9 * rate_hz], fs=rate_hz)
-    return float(gd_samples[0]) / rate_hz
-
-
-def _digitise(x: np.ndarray, quantize: bool, lsb: float, bits: int, full_scale: float):
-    """Quantise to counts of ``lsb`` and clip to the signed ``bits`` range, or clip to +-full_scale."""
-    if quantize:
-        lo, hi = -(2 ** (int(bits) - 1)), 2 ** (int(bits) - 1) - 1
-        counts = np.rint(x / lsb)
-        n_sat = int(np.count_nonzero((counts < lo) | (counts > hi)))
-        return np.clip(counts, lo, hi) * lsb, n_sat
-    n_sat = int(np.count_nonzero(np.abs(x) > full_scale))
-    return np.clip(x, -full_scale, full_scale), n_sat
-
-
-def gyro_measure(profile: GyroProfile, t_ns: np.ndarray, omega_true_body_rad_s: np.ndarray,
-                 rng: np.random.Generator) -> GyroOutput:
-    """Corrupt a true body rate (N, 3) sampled at ``t_ns`` (int64) with ``profile``.
-
-    Irregular stamps (the handheld scenario's phone clock): the per-sample white noise and the low-pass
-    use the median rate (the chip samples on its own clock; the filter is applied to the sequence as
-    sampled), the bias random walk uses the actual intervals.
-
-    Random draws, in order, from two children of ``rng`` (bias, then noise) so that a longer run keeps
-    the same turn-on bias.
-    """
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    rate_hz = _rate_hz(t_ns, "gyro_t_ns")
-    n = len(t_ns)
-    rng_bias, rng_noise = rng.spawn(2)
-    bias0 = profile.turn_on_bias_body_rad_s + profile.turn_on_bias_sigma_rad_s * rng_bias.standard_normal(3)
-    dt_s = np.diff(t_ns) * 1e-9
-    steps = rng_bias.standard_normal((n - 1, 3)) * (profile.bias_rw_rad_s2_sqrt_hz * np.sqrt(dt_s))[:, None]
-    bias = np.vstack([bias0, bias0 + np.cumsum(steps, axis=0)])
-    noise = rng_noise.standard_normal((n, 3)) * profile.white_noise_sigma_rad_s(rate_hz)
-    raw = omega_true_body_rad_s + bias + noise
-    filtered, delay_s = _lowpass(raw, profile.lowpass_hz, profile.lowpass_order, rate_hz,
-                                 f"gyro profile {profile.name!r}")
-    meas, n_sat = _digitise(filtered, profile.quantize, profile.lsb_rad_s, profile.bits, profile.range_rad_s)
-    return GyroOutput(meas, bias, n_sat, delay_s)
-
-
-def accel_measure(profile: GyroProfile, t_ns: np.ndarray, specific_force_body_m_s2: np.ndarray,
-                  rng: np.random.Generator) -> np.ndarray:
-    """Accelerometer: specific force + white noise (``accel_noise_density`` sqrt(rate)) through the
-    same low-pass as the gyro (the MPU6050's DLPF filters both). No bias, no quantisation."""
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    rate_hz = _rate_hz(t_ns, "accel t_ns")
-    noise = rng.standard_normal(specific_force_body_m_s2.shape) * (
-        profile.accel_noise_density_m_s2_sqrt_hz * math.sqrt(rate_hz))
-    y, _ = _lowpass(specific_force_body_m_s2 + noise, profile.lowpass_hz, profile.lowpass_order, rate_hz,
-                    f"gyro profile {profile.name!r} (accelerometer)")
-    return y
-
-
-def mag_measure(profile: MagProfile, b_true_body_T: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, int]:
-    """Magnetometer: soft_iron @ b_true_body + hard_iron + noise, then quantise and saturate.
-
-    Returns (b_meas_body_T (M, 3), number of clipped sample-axis values).
-    """
-    b = np.asarray(b_true_body_T, dtype=float) @ profile.soft_iron.T + profile.hard_iron_T
-    b = b + profile.noise_sigma_T * rng.standard_normal(b.shape)
-    return _digitise(b, profile.quantize, profile.lsb_T, profile.bits, profile.range_T)
-
-
-# ----------------------------------------------------------------------------- a phone's clock
-
-def irregular_times_ns(start_t_ns: int, duration_s: float, rate_hz: float, rng: np.random.Generator, *,
-                       jitter_fraction: float = 0.1, drop_probability: float = 0.002) -> np.ndarray:
-    """Sampling instants (int64 ns) at a nominal rate with Gaussian jitter (std ``jitter_fraction`` of a
-    period, clipped to +-0.4 period, so the order is kept) and samples dropped with ``drop_probability``
-    (the first is always kept)."""
-    n = int(math.floor(duration_s * rate_hz + 1e-9)) + 1
-    period_s = 1.0 / rate_hz
-    jitter = np.clip(rng.standard_normal(n) * jitter_fraction * period_s, -0.4 * period_s, 0.4 * period_s)
-    keep = rng.random(n) >= drop_probability
-    keep[0] = True
-    t_s = np.arange(n) * period_s + jitter
-    t_s[0] = max(t_s[0], 0.0)
-    t_s = np.minimum(t_s, duration_s)
-    t_ns = np.int64(start_t_ns) + np.rint(t_s[keep] * 1e9).astype(np.int64)
-    if np.any(np.diff(t_ns) <= 0):          # cannot happen with the clip; checked, not assumed
-        raise ConfigError(f"irregular clock at {rate_hz} Hz: stamps not strictly increasing")
-    return t_ns
+    b, a = lowpass_design(profile.lowpass_hz, profile.lowpass_order, rate_hz)
+    return dc_group_delay_s(b, a, rate_hz)

@@ -1,0 +1,39 @@
+"""Physical and geodetic constants, each defined once (H2: SI inside, the unit in every name).
+
+Unit conversions (``DEG2RAD``, ``NT_PER_T``, ...) are ``fusion.units``; this module holds the numbers
+of the Earth and of gravity that the simulator, the estimators, the factors and the importers share.
+It imports nothing of the package, so any layer may import it.
+"""
+import math
+
+G0_M_S2 = 9.80665                          # standard gravity (CGPM 1901): the "g" unit of accelerometers
+
+# WGS-84 (NIMA TR8350.2, 3rd ed., tables 3.1 and 3.3)
+WGS84_A_M = 6378137.0                      # semi-major axis
+WGS84_F = 1.0 / 298.257223563              # flattening
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)       # first eccentricity squared (6.69437999014e-3)
+WGS84_B_M = WGS84_A_M * (1.0 - WGS84_F)    # semi-minor axis
+MU_EARTH_M3_S2 = 3.986004418e14            # GM, with the atmosphere
+OMEGA_EARTH_RAD_S = 7.292115e-5            # Earth rotation rate (15.04 deg/h)
+
+# WGS-84 normal gravity (TR8350.2 eq. 4-1 and 4-3)
+GAMMA_EQUATOR_M_S2 = 9.7803253359          # normal gravity on the equator
+_SOMIGLIANA_K = 0.00193185265241
+_WGS84_M = 0.00344978650684                # omega^2 a^2 b / GM
+
+
+def normal_gravity_m_s2(lat_deg: float, alt_m: float) -> float:
+    """WGS-84 normal gravity magnitude (Somigliana, with the 2nd-order height correction), m/s^2.
+
+    Mexico City (19.43 N, 2240 m): 9.7794 m/s^2.
+    """
+    s2 = math.sin(math.radians(lat_deg)) ** 2
+    gamma = GAMMA_EQUATOR_M_S2 * (1.0 + _SOMIGLIANA_K * s2) / math.sqrt(1.0 - WGS84_E2 * s2)
+    h = alt_m / WGS84_A_M
+    return gamma * (1.0 - 2.0 * h * (1.0 + WGS84_F + _WGS84_M - 2.0 * WGS84_F * s2) + 3.0 * h * h)
+
+# Rest: VQF's thresholds (Laidig & Seel 2023: restThGyr 2 deg/s, restThAcc 0.5 m/s^2), the one rest test
+# that the gravity factors (factors/gravity.py), the rest check of the setup (fusion.estimators.setup)
+# and the noise-from-the-log calibration (fusion.calibrate) share.
+REST_RATE_RAD_S = math.radians(2.0)        # mean (bias-corrected) rate below this
+REST_SPREAD_M_S2 = 0.5                     # and the specific force's spread below this
