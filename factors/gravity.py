@@ -43,7 +43,10 @@ import gtsam
 import numpy as np
 
 from factors import gyro
-from fusion.constants import G0_M_S2, REST_RATE_RAD_S, REST_SPREAD_M_S2   # g when the site is not known; VQF rest
+from fusion.constants import G0_M_S2   # standard gravity, when the site is not known
+# fusion/estimators/graph.py (rewritten on another branch this round) reads these as gravity.REST_*: the
+# merge points it at fusion.constants and deletes this line
+from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2  # noqa: F401
 
 DEFAULT_GATE_M_S2 = 0.3
 DEFAULT_LEVER_M = 0.1               # sensor offset from the rotation centre assumed by the rate gate

@@ -25,18 +25,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
-
-def tilt_compensated_heading_rad(m_body, roll_rad: float, pitch_rad: float) -> float:
-    """Magnetic heading (rad, east of magnetic north) from a body field and tilt (thesis 4.10-4.12)."""
-    mx, my, mz = (float(v) for v in m_body)
-    cphi, sphi, cth, sth = math.cos(roll_rad), math.sin(roll_rad), math.cos(pitch_rad), math.sin(pitch_rad)
-    x_h = mx * cth + my * sphi * sth + mz * cphi * sth
-    y_h = my * cphi - mz * sphi
-    return math.atan2(-y_h, x_h)
-
-
-def wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+from fusion.attitude import tilt_compensated_heading_rad, wrap_pi
 
 
 def yaw_and_jacobian(R_ned_body: gtsam.Rot3) -> tuple[float, np.ndarray]:

@@ -166,7 +166,7 @@ _BIAS_MEAN_VAR = []     # the compiled loop, made on first use (numba is not imp
 def _bias_mean_var(*args) -> float:
     if not _BIAS_MEAN_VAR:
         try:
-            from fusion.estimators.mekf import maybe_njit as _maybe_njit
+            from fusion.estimators.jit import maybe_njit as _maybe_njit
             _BIAS_MEAN_VAR.append(_maybe_njit(_bias_mean_var_loop))
         except ImportError:  # pragma: no cover - the estimators package is always present in this repo
             _BIAS_MEAN_VAR.append(_bias_mean_var_loop)

@@ -19,7 +19,6 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -57,8 +56,9 @@ def _resolve(name: str, modules) -> str | None:
     return None
 
 
-def imports_of(module: str, path: Path, modules) -> set[str]:
-    """The modules of the tree that ``module`` imports, from every import statement in its source."""
+def imports_of(module: str, path: Path, modules, external: set | None = None) -> set[str]:
+    """The modules of the tree that ``module`` imports, from every import statement in its source (the
+    top-level names of the imports from outside the tree go into ``external`` when given)."""
     is_package = path.name == "__init__.py"
     out = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
@@ -81,12 +81,32 @@ def imports_of(module: str, path: Path, modules) -> set[str]:
             resolved = _resolve(target, modules)
             if resolved is not None and resolved != module:
                 out.add(resolved)
+            elif resolved is None and external is not None and target:
+                external.add(target.split(".")[0])
     return out
 
 
 def import_graph(root: Path = ROOT, packages=PACKAGES) -> dict[str, set[str]]:
     modules = module_files(root, packages)
     return {m: imports_of(m, p, modules) for m, p in modules.items()}
+
+
+def reaches(graph: dict[str, set[str]], external: dict[str, set[str]], module: str, package: str) -> list[str]:
+    """A shortest import chain from ``module`` to a module that imports the outside ``package`` ([] if none)."""
+    parent = {module: None}
+    queue = deque([module])
+    while queue:
+        node = queue.popleft()
+        if package in external[node]:
+            chain = [node]
+            while parent[chain[-1]] is not None:
+                chain.append(parent[chain[-1]])
+            return chain[::-1] + [package]
+        for nxt in sorted(graph[node]):
+            if nxt not in parent:
+                parent[nxt] = node
+                queue.append(nxt)
+    return []
 
 
 def _shortest_cycle(graph, members: set[str]) -> list[str]:
@@ -210,6 +230,42 @@ def test_tree_has_no_import_cycle():
     gone = set(CYCLES_BEING_REMOVED) - {frozenset(members) for members, _ in cycles}
     assert not gone, ("cycles listed in CYCLES_BEING_REMOVED are gone; delete them from the list: "
                       + "; ".join(", ".join(sorted(c)) for c in gone))
+
+
+# The filters written in numpy / numba and what they are built from never load gtsam (issue 15), at import
+# or at any call. Pending: the MEKF and the thesis filter still take their problem (build_problem) and,
+# for the MEKF, its gravity start (align) and gravity windows from fusion/estimators/graph.py and
+# factors/gravity.py, which other branches of this round are splitting; each chain is listed exactly.
+NO_GTSAM = ("fusion.attitude", "fusion.constants", "fusion.sensors", "fusion.estimators.base",
+            "fusion.estimators.mekf_config", "fusion.estimators.mekf_kernels", "fusion.estimators.mekf_numpy",
+            "fusion.estimators.mekf", "fusion.estimators.mekf_bank", "fusion.estimators.thesis_kf")
+NO_GTSAM_PENDING = {     # module -> what still pulls gtsam in (the failure message prints the chain)
+    "fusion.estimators.mekf": "graph.build_problem; factors.gravity's window and gate helpers",
+    "fusion.estimators.mekf_bank": "graph.align (the TRIAD start with gravity)",
+    "fusion.estimators.thesis_kf": "graph.build_problem",
+}
+
+
+def test_numpy_filters_never_import_gtsam():
+    modules = module_files(ROOT)
+    external = {m: set() for m in modules}
+    graph = {m: imports_of(m, p, modules, external[m]) for m, p in modules.items()}
+    chains = {m: reaches(graph, external, m, "gtsam") for m in NO_GTSAM}
+    new = {m: c for m, c in chains.items() if c and m not in NO_GTSAM_PENDING}
+    assert not new, "gtsam reached from numpy-only modules:\n  " + "\n  ".join(" -> ".join(c) for c in new.values())
+    gone = sorted(m for m, c in NO_GTSAM_PENDING.items() if not chains[m])
+    assert not gone, f"no longer reach gtsam, delete from NO_GTSAM_PENDING: {gone}"
+
+
+def test_checker_follows_an_import_chain_to_an_outside_package(tmp_path):
+    _write_tree(tmp_path, {"pkg/__init__.py": "", "pkg/a.py": "def f():\n    from pkg import b\n",
+                           "pkg/b.py": "import pkg.c\n", "pkg/c.py": "import gtsam.noiseModel\n",
+                           "pkg/d.py": "import numpy\n"})
+    modules = module_files(tmp_path, ("pkg",))
+    external = {m: set() for m in modules}
+    graph = {m: imports_of(m, p, modules, external[m]) for m, p in modules.items()}
+    assert reaches(graph, external, "pkg.a", "gtsam") == ["pkg.a", "pkg.b", "pkg.c", "gtsam"]
+    assert reaches(graph, external, "pkg.d", "gtsam") == []
 
 
 def test_tree_has_no_forbidden_import():

@@ -17,6 +17,7 @@ import pytest
 from fusion.errors import ConfigError
 from fusion.estimators import ESTIMATOR_NAMES, config_from_profiles, get_estimator
 from fusion.estimators import mekf as mekf_mod
+from fusion.estimators import mekf_kernels
 from fusion.estimators import thesis_kf
 from fusion.estimators.graph import build_problem
 from fusion.estimators.mekf import MEKFConfig, agreement, estimate_mekf, run_mekf
@@ -474,14 +475,14 @@ def test_mekf_kernel_leaves_no_epoch_unwritten(monkeypatch):
     meas = simulate("orbit", duration_s=30.0, seed=SEED)
     cfg = _config(meas, "eci")
     prob = build_problem(meas, cfg)
-    real = mekf_mod._run_numpy
+    real = mekf_mod.run_numpy
 
     def skips_first(*args):
         out = real(*args)
         args[-5][0] = np.nan                 # out_q of the chunk's first epoch, as if never written
         return out
 
-    monkeypatch.setattr(mekf_mod, "_run_numpy", skips_first)
+    monkeypatch.setattr(mekf_mod, "run_numpy", skips_first)
     from fusion.errors import EstimationError
     with pytest.raises(EstimationError, match="expected a finite attitude at every epoch, got NaN at epoch 0"):
         run_mekf(prob, meas, cfg, options=MEKFConfig(use_numba=False))
@@ -532,5 +533,5 @@ def test_numba_cache_is_keyed_by_source_content_and_kept_out_of_the_tree(tmp_pat
     from pathlib import Path
     assert Path(sys.prefix) in a.parents
     if mekf_mod.HAVE_NUMBA:
-        src_dir = Path(mekf_mod.__file__).parent / "__pycache__"
-        assert not list(src_dir.glob("mekf.*.nbi")), "numba wrote its index into the source tree"
+        src_dir = Path(mekf_kernels.__file__).parent / "__pycache__"
+        assert not list(src_dir.glob("mekf_kernels.*.nbi")), "numba wrote its index into the source tree"

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from fusion import frames
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.jit import maybe_njit
-from fusion.estimators.mekf import _quat_multiply, _so3_coefficients
+from fusion.estimators.mekf_kernels import quat_multiply, so3_coefficients
 from fusion.types import Estimate, Measurements
 
 SMOOTHERS = ("isam2", "fixed-lag", "batch")
@@ -33,8 +33,8 @@ SMOOTHERS = ("isam2", "fixed-lag", "batch")
 @maybe_njit
 def _step(q, wx, wy, wz, dt):
     px, py, pz = wx * dt, wy * dt, wz * dt
-    s, c, d, hs, hc = _so3_coefficients(px * px + py * py + pz * pz)
-    _quat_multiply(q, hc, hs * px, hs * py, hs * pz, False)
+    s, c, d, hs, hc = so3_coefficients(px * px + py * py + pz * pz)
+    quat_multiply(q, hc, hs * px, hs * py, hs * pz, False)
 
 
 @maybe_njit

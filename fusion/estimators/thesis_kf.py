@@ -36,7 +36,7 @@ random walk per 10 ms step (5e-4 deg) is five times the 1e-4 deg of ``state_sigm
 
 Measured angles at each magnetometer epoch (the thesis's construction):
 
-- heading: the tilt-compensated compass of eq. 4.10-4.12 (``factors.heading.tilt_compensated_heading_rad``)
+- heading: the tilt-compensated compass of eq. 4.10-4.12 (``fusion.attitude.tilt_compensated_heading_rad``)
   plus the declination of the reference field, ``atan2(B_east, B_north)`` from IGRF (for 'eci' the field's
   azimuth in the eci x-y plane); unwrapped over time so the angle state stays continuous;
 - roll, pitch: from the accelerometer (the reaction to gravity, FRD body axes):
@@ -70,8 +70,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from factors.heading import tilt_compensated_heading_rad
 from fusion import frames
+from fusion.attitude import tilt_compensated_heading_rad
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.graph import build_problem
