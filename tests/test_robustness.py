@@ -123,7 +123,7 @@ def test_mekf_gyro_gap_restarts_instead_of_integrating(gap_log, monkeypatch):
     assert 2.0 < nees[late].mean() < 4.5                           # consistent again (3 dof; measured 3.07)
 
     # without the restart (the held rate integrated across the 30 s): ~5 deg off while claiming ~0.1 deg
-    monkeypatch.setattr(mekf_mod, "_gap_restart_epochs", lambda prob, mag_t: np.zeros(0, dtype=np.int64))
+    monkeypatch.setattr(mekf_mod, "gap_restart_epochs", lambda prob, mag_t: np.zeros(0, dtype=np.int64))
     held = get_estimator("mekf")(gap_log, _cfg())
     t_h, ang_h, nees_h = _mekf_gap_numbers(held, gap_log)
     w_h = (t_h >= 430.0) & (t_h < 440.0)

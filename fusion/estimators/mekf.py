@@ -127,10 +127,10 @@ from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.graph import build_problem
+from fusion.estimators.jit import HAVE_NUMBA
 from fusion.estimators.mekf_bank import (best_hypothesis, decide_bank, gap_restart_epochs, hypothesis_spread,
                                          initial_bank, replay, restart_after_gap)
 from fusion.estimators.mekf_config import MEKFConfig
-from fusion.estimators.jit import HAVE_NUMBA
 from fusion.estimators.mekf_kernels import run_compiled
 from fusion.estimators.mekf_numpy import run_numpy
 from fusion.types import Estimate, Measurements
