@@ -34,10 +34,11 @@ import math
 import gtsam
 import numpy as np
 
+from fusion.constants import REST_SPREAD_M_S2     # VQF's restThAcc, shared with the gravity factors
+
 REST_RATE_SIGMA_RAD_S = math.radians(0.01)
 SPREAD_FACTOR = 1.5
 MAX_MEAN_RATE_RAD_S = math.radians(10.0)
-MAX_ACC_SPREAD_M_S2 = 0.5
 GRAVITY_FLOOR_RAD = math.radians(0.25)
 FIELD_FLOOR_RAD = math.radians(0.5)
 MIN_SAMPLES = 8
@@ -77,7 +78,7 @@ def still_interval(omega: np.ndarray, accel: np.ndarray, b_body: np.ndarray, noi
     if np.linalg.norm(omega.mean(axis=0)) > MAX_MEAN_RATE_RAD_S:
         return None
     f = accel.mean(axis=0)
-    if abs(np.linalg.norm(f) - g_m_s2) > gate_m_s2 or np.linalg.norm(accel.std(axis=0)) > MAX_ACC_SPREAD_M_S2:
+    if abs(np.linalg.norm(f) - g_m_s2) > gate_m_s2 or np.linalg.norm(accel.std(axis=0)) > REST_SPREAD_M_S2:
         return None
     for x, floor in ((accel, GRAVITY_FLOOR_RAD), (b_body, FIELD_FLOOR_RAD)):
         ang, bound = _half_change_rad(x)

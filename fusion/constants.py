@@ -32,8 +32,9 @@ def normal_gravity_m_s2(lat_deg: float, alt_m: float) -> float:
     h = alt_m / WGS84_A_M
     return gamma * (1.0 - 2.0 * h * (1.0 + WGS84_F + _WGS84_M - 2.0 * WGS84_F * s2) + 3.0 * h * h)
 
-# Rest: VQF's thresholds (Laidig & Seel 2023: restThGyr 2 deg/s, restThAcc 0.5 m/s^2), the one rest test
-# that the gravity factors (factors/gravity.py), the rest check of the setup (fusion.estimators.setup)
-# and the noise-from-the-log calibration (fusion.calibrate) share.
+# Rest: VQF's thresholds (Laidig & Seel 2023: restThGyr 2 deg/s, restThAcc 0.5 m/s^2), shared by the
+# gravity factors' rest windows (factors/gravity.py), the rest factor's accelerometer check
+# (factors/rest.py), the setup's rest check (fusion.estimators.setup) and the noise-from-the-log
+# calibration (fusion.calibrate).
 REST_RATE_RAD_S = math.radians(2.0)        # mean (bias-corrected) rate below this
 REST_SPREAD_M_S2 = 0.5                     # and the specific force's spread below this
