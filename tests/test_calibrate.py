@@ -24,7 +24,7 @@ from fusion.cli import build_parser
 from fusion.cli.imports import add_parsers
 from fusion.cli.options import run_options
 from fusion.simulate import simulate
-from fusion.simulate.profiles import HMC5883L
+from fusion.sensors import HMC5883L
 from logs.calibration_json import save_mag_calibration
 from logs.writer import write_log
 from tests.factor_check import analytic_whitened_jacobian, numerical_whitened_jacobian

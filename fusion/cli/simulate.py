@@ -17,7 +17,7 @@ def _orbit_of(tle: str):
 
 
 def cmd_simulate(args) -> int:
-    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.sensors import get_gyro_profile, get_mag_profile
     from fusion.simulate.scenarios import DEFAULT_PROFILES, scenario_metadata, simulate
     from logs.writer import write_log
     out = Path(args.output)
