@@ -1,9 +1,10 @@
 """Plots (matplotlib, Agg backend; PNG): attitude error per axis with +-3 sigma bounds, bias estimates
 against truth with bounds, magnetometer residuals. Every figure has a title, axis labels with units and
-a legend.
+a legend. ``emit_json``: a command's numbers as JSON on stdout or in a file (written atomically).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,16 @@ from fusion.frames import quat_wxyz_to_rotation
 from fusion.metrics import attitude_error_ref_rad, truth_bias_at
 from fusion.types import Estimate, Measurements
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
+
+
+def emit_json(obj, path: str | None) -> None:
+    """``obj`` as indented JSON on stdout (``path`` None or '-') or written atomically to ``path``."""
+    text = json.dumps(obj, indent=2, sort_keys=False, allow_nan=True)
+    if path in (None, "-"):
+        print(text)
+        return
+    from fusion.atomic import atomic_write_text
+    atomic_write_text(Path(path), text + "\n")
 
 
 def _plt():
