@@ -86,9 +86,21 @@ def test_field_factor_zero_at_truth_and_jacobian(rotvec):
     vals2.insert(R(0), R_true.retract(np.array([0.01, -0.02, 0.03])))
     np.testing.assert_allclose(analytic_whitened_jacobian(f, vals2), numerical_whitened_jacobian(f, vals2),
                                atol=1e-5 * np.linalg.norm(B_REF_NED_T) * 1e9 / 200)
-    # pure model Jacobian = skew(b_pred)
+    # the pure model against an independent construction: b_body = R^T b_ref with scipy's rotation of the
+    # same rotation vector (not gtsam's unrotate); 1e-18 T = 1e-9 nT, float rounding of a 5e4 nT field
     pred, Hm = magnetometer.predict_body_T(R_true, B_REF_NED_T)
-    np.testing.assert_allclose(pred, b_meas, atol=1e-18)
+    np.testing.assert_allclose(pred, Rotation.from_rotvec(rotvec).inv().apply(B_REF_NED_T), atol=1e-18)
+    # its Jacobian Hm against central differences over a right perturbation R Exp(d): truncation
+    # eps^2 |b| ~ 5e-17 T and rounding 1e-16 |b| / eps ~ 5e-15 T, so 1e-9 |b| is ample while a sign or
+    # transpose mistake is O(|b|) = 5e-5 T
+    eps = 1e-6
+    H_num = np.column_stack([(magnetometer.predict_body_T(R_true.retract(d), B_REF_NED_T)[0]
+                              - magnetometer.predict_body_T(R_true.retract(-d), B_REF_NED_T)[0]) / (2 * eps)
+                             for d in np.eye(3) * eps])
+    np.testing.assert_allclose(Hm, H_num, atol=1e-9 * np.linalg.norm(B_REF_NED_T))
+    # and the hand formula: d(R Exp(d))^T b / dd = [R^T b]x (the right-perturbation identity)
+    bx, by, bz = pred
+    np.testing.assert_allclose(Hm, [[0.0, -bz, by], [bz, 0.0, -bx], [-by, bx, 0.0]], atol=1e-18)
 
 
 def test_hard_iron_factor_zero_at_truth_and_jacobians():

@@ -225,10 +225,18 @@ def test_huge_claimed_sizes_fail_fast_with_small_memory(seeds, tmp_path, case):
     assert rss_delta_mb < 200, f"{case}: ru_maxrss grew {rss_delta_mb:.0f} MB"
 
 
-def test_bounded_chunk_limits_are_documented():
+def test_bounded_chunk_limits_hold_at_their_edges():
+    # the claimed-size check at its edges (the HUGE_CASES above go through whole files): 1 GiB is the most a
+    # chunk may claim (mcap writers default to 1-4 MiB chunks), and above 64 MiB at most 64x its compressed
+    # size (zstd on our float rows compresses ~3-10x); one byte over either edge is damage, named in one line
     import logs.reader as R
-    assert R.MAX_CHUNK_UNCOMPRESSED_BYTES == 1 << 30 and R.MAX_CHUNK_RATIO == 64
-    assert "MAX_CHUNK_UNCOMPRESSED_BYTES" in R.__doc__ and "MAX_CHUNK_RATIO" in R.__doc__
+    one_gib = 1 << 30
+    R._check_claimed_size("chunk at 0", one_gib, one_gib // 64)                  # both limits exactly met
+    with pytest.raises(R._Damage, match="more than the 1073741824 bytes"):
+        R._check_claimed_size("chunk at 0", one_gib + 1, one_gib)
+    R._check_claimed_size("chunk at 0", 64 << 20, 1)                             # below 64 MiB: no ratio check
+    with pytest.raises(R._Damage, match="more than 64x"):
+        R._check_claimed_size("chunk at 0", 64 * (2 << 20) + 1, 2 << 20)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -269,8 +269,38 @@ def test_thesis_kf_runs_on_an_orbit_log():
     assert "not an estimate" in est.diagnostics["model_note"]
 
 
-def test_thesis_kf_docstring_states_the_transition_typo():
-    assert "[[1, -dt], [1, 1]]" in thesis_kf.__doc__ and "typo" in thesis_kf.__doc__
+def test_thesis_transition_keeps_the_drift_constant():
+    # eq. 4.39 corrected (the thesis prints [[1, -dt], [1, 1]], which adds the angle to the drift): with no
+    # rate input the drift stays what it was and the angle integrates minus it, exactly (float products)
+    F, B = thesis_transition(np.full(100, 0.05))
+    x = np.array([0.0, 0.02])                      # angle 0 deg, drift 0.02 deg/s
+    for Fk in F:
+        x = Fk @ x
+    np.testing.assert_allclose(x, [-0.02 * 0.05 * 100, 0.02], rtol=1e-12)
+    np.testing.assert_array_equal(B, np.tile([0.05, 0.0], (100, 1)))   # the rate enters the angle only
+
+
+def test_thesis_filter_reaches_the_riccati_steady_state_gain():
+    # the per-axis KF with the thesis's tuning (Q = 1e-4^2 I, R = 0.1^2 per 50 ms step) must converge to
+    # the gain of the discrete algebraic Riccati equation, solved independently by scipy:
+    # K = P- H^T (H P- H^T + R)^-1 with P- the DARE solution, and the filtered P_f = (I - K H) P-; the
+    # filter's own gain is P_f H^T / R. The transient decays as the closed loop's slowest eigenvalue
+    # (|1 - K_angle| ~ 0.99 per step): 1e-9 relative after ~2000 steps, so 6000 steps and rtol 1e-8
+    import scipy.linalg
+    c = ThesisKFConfig()
+    dt, m_steps = 0.05, 6000
+    q, r = c.state_sigma_deg**2, c.observation_sigma_deg**2
+    F, _ = thesis_transition(np.full(m_steps, dt))
+    Q = np.broadcast_to(np.eye(2) * q, (m_steps, 2, 2)).copy()
+    z = np.random.default_rng(SEED).standard_normal((m_steps, 1)) * c.observation_sigma_deg
+    res = thesis_filter(np.full(m_steps, dt), np.zeros((m_steps, 1)), Q, z, np.zeros((1, 2)),
+                        np.eye(2) * c.initial_sigma_deg**2, r)
+    H = np.array([[1.0, 0.0]])
+    P_minus = scipy.linalg.solve_discrete_are(F[0].T, H.T, np.eye(2) * q, np.array([[r]]))
+    K_dare = (P_minus @ H.T / (H @ P_minus @ H.T + r)).ravel()
+    K_filter = res.P_filt[-1, 0] @ H.T.ravel() / r
+    np.testing.assert_allclose(K_filter, K_dare, rtol=1e-8)
+    np.testing.assert_allclose(res.P_filt[-1, 0], (np.eye(2) - np.outer(K_dare, H)) @ P_minus, rtol=1e-8)
 
 
 # ----------------------------------------------------------------------------- 2. MEKF against iSAM2
