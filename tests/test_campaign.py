@@ -28,11 +28,47 @@ def test_campaign_runs_and_aggregates(small_campaign):
     # runs is above the chi-square(3)/3 lower 2.5 % quantile of the RMS ratio (0.27) and, for a
     # consistent one, below its upper quantile (1.76) with margin for the short runs' nonlinearity
     assert all(0.27 < r < 3.0 for r in d["bias_to_bound"]), d
-    assert agg["crlb"]["att_bound_rms_deg"] > 0
+    _bound_within_physics(agg["crlb"], first_seed=7, duration_s=240.0)
     # the keyframed graph at truth is within 1 % of the per-sample bound (tests/test_bounds.py): the
     # consistency ratio and the bound ratio agree to that
     assert abs(d["attitude_to_bound"] / d["attitude_consistency_ratio"] - 1.0) < 0.01, d
-    assert agg["crlb"]["filtered_att_bound_rms_deg"] > agg["crlb"]["att_bound_rms_deg"]   # a filter sees less
+
+
+def _bound_within_physics(crlb: dict, first_seed: int, duration_s: float) -> None:
+    """The campaign's pooled CRLB against closed forms for the same sensors (not the bound's own code)."""
+    import math
+    from fusion.estimators import config_from_profiles
+    from fusion.simulate.profiles import get_gyro_profile, get_mag_profile
+    from fusion.simulate.scenarios import simulate
+    meas = simulate("orbit", duration_s=duration_s, seed=first_seed)
+    rate_hz = 1e9 / float(np.median(np.diff(meas.gyro_t_ns)))
+    cfg = config_from_profiles(get_gyro_profile(meas.sensor_profile["gyro"]),
+                               get_mag_profile(meas.sensor_profile["mag"]), rate_hz)
+    N = cfg.gyro_noise_density_rad_s_sqrt_hz
+    # bias: nothing beats the gyro's white noise averaged over the record, N / sqrt(T) (the CRLB with the
+    # attitude known exactly; 1.16 deg/h for 0.005 deg/s/sqrt(Hz) over 240 s; 1 %: T to a sample); the
+    # magnetometer sees only the two axes across the field per sample, but the body's 2-4 deg/s rotation
+    # sweeps the field through every axis within the record, so at most 5x (every axis observed for an
+    # effective T / 25 = 10 s at least); measured 2.0-3.2x
+    arw_deg_h = math.degrees(N / math.sqrt(duration_s)) * 3600.0
+    ratio = np.asarray(crlb["bias_bound_final_deg_h"]) / arw_deg_h
+    assert np.all((0.99 < ratio) & (ratio < 5.0)), ratio
+    # attitude: one magnetometer sample alone gives sigma_mag / |B| (0.36 deg) about the axes across the
+    # field, so linking the samples with a gyro can only do better; the floor is the gyro with its bias known,
+    # the steady-state two-filter smoother of a random walk (q = N^2 / f_mag per sample) in white angle noise
+    # (r = (sigma_mag / |B|)^2): P- = (q + sqrt(q^2 + 4 q r)) / 2, P_s = P- r / (P- + 2 r) (0.017 deg)
+    mag_ok = np.all(np.isfinite(meas.b_body_T), axis=1)
+    f_mag_hz = 1e9 / float(np.median(np.diff(meas.mag_t_ns[mag_ok])))
+    sigma_theta_rad = cfg.mag_sigma_T / float(np.median(np.linalg.norm(meas.b_body_T[mag_ok], axis=1)))
+    q, r = N**2 / f_mag_hz, sigma_theta_rad**2
+    p_minus = 0.5 * (q + math.sqrt(q * q + 4.0 * q * r))
+    floor_deg = math.degrees(math.sqrt(p_minus * r / (p_minus + 2.0 * r)))
+    assert floor_deg < crlb["att_bound_rms_deg"] < math.degrees(sigma_theta_rad), (
+        floor_deg, crlb["att_bound_rms_deg"], math.degrees(sigma_theta_rad))
+    # a causal filter sees only the past: above the smoother, and above the filter's own steady state
+    # P_f = P- r / (P- + r) (bias known) as well
+    filt_floor_deg = math.degrees(math.sqrt(p_minus * r / (p_minus + r)))
+    assert crlb["filtered_att_bound_rms_deg"] > max(crlb["att_bound_rms_deg"], filt_floor_deg)
 
 
 def _synthetic_rows(scale: float, n: int = 50, seed: int = 3):
