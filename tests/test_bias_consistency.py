@@ -27,13 +27,27 @@ def logs_():
 @pytest.mark.parametrize("name", ["batch", "mekf"])
 def test_consistent_bias_is_not_flagged_and_a_step_is(logs_, name):
     clean, stepped, cfg = logs_
-    c = bias_consistency(get_estimator(name)(clean, cfg), cfg)
-    s = bias_consistency(get_estimator(name)(stepped, cfg), cfg)
-    # the z of the check adds the two sigmas as if independent (conservative): measured 0.6 (batch) and
-    # 1.0 (mekf) on the clean orbit; the step is 300 deg/h against a random walk of 2e-5 rad/s^2/sqrt(Hz)
-    # (~2 deg/h over 60 s) and sigmas of ~3 deg/h: measured ~20
-    assert c["bias_drift_max_sigma"] < 2.0 and c["bias_drift_warning"] is None
+    est_c, est_s = get_estimator(name)(clean, cfg), get_estimator(name)(stepped, cfg)
+    c, s = bias_consistency(est_c, cfg), bias_consistency(est_s, cfg)
+    # the z of the check adds the two sigmas as if independent (conservative: each z is at most N(0, 1) for
+    # a consistent estimate); over 3 axes x ~22 windows the largest |N(0, 1)| passes the warning's 4 with
+    # p = 66 x 6.3e-5 = 4e-3, so a clean run stays below it
+    assert c["bias_drift_max_sigma"] < BIAS_DRIFT_SIGMA_WARN and c["bias_drift_warning"] is None
+    # the step: 300 deg/h against the configured random walk (1e-6 rad/s^2/sqrt(Hz): 1.6 deg/h over a 60 s
+    # window) and the estimates' own sigmas (2-3 deg/h): the window holding it moves the estimate by a large
+    # part of the step, so z is far beyond the warning (3x = 12: a tenth of the step against the sigmas)
     assert s["bias_drift_max_sigma"] > 3 * BIAS_DRIFT_SIGMA_WARN and s["bias_drift_axis"] == "x"
+    # and the estimate recovers the step itself: the same log with and without it differ only by the step,
+    # so the final x biases differ by 300 deg/h within 4 of their two final sigmas combined, plus what is left
+    # of the step's transient after the 900 s since it: the walk lets the estimate move with a time constant
+    # tau = (sigma_b / q)^2 (~150 s here), a remainder of 300 deg/h x exp(-900 s / tau)
+    step_rad_s = est_s.gyro_bias_body_rad_s[-1, 0] - est_c.gyro_bias_body_rad_s[-1, 0]
+    var_s, var_c = est_s.cov_bias_rad2_s2[-1, 0, 0], est_c.cov_bias_rad2_s2[-1, 0, 0]
+    tau_s = var_s / cfg.gyro_bias_rw_rad_s2_sqrt_hz**2
+    t_since_s = (est_s.t_ns[-1] - clean.gyro_t_ns[0]) * 1e-9 - 900.0
+    true_step_rad_s = np.radians(300.0) / 3600.0
+    tol = 4.0 * np.sqrt(var_s + var_c) + true_step_rad_s * np.exp(-t_since_s / tau_s)
+    assert abs(step_rad_s - true_step_rad_s) < tol, (step_rad_s * 206264.8, tol * 206264.8, tau_s)
     assert 840.0 <= s["bias_drift_t_s"] <= 960.0          # the window holding the step (60 s windows)
     assert "treat the bias sigma as optimistic" in s["bias_drift_warning"]
 

@@ -60,7 +60,34 @@ def test_info_json_and_units(orbit_log, capsys):
     rc, out, _ = _run(capsys, "info", str(orbit_log), "--json")
     assert rc == 0
     info = json.loads(out)
-    assert "/imu" in json.dumps(info) and "/mag" in json.dumps(info)
+    # every number in the JSON carries its unit in its key (STYLE H2), or is a count
+    unit_suffixes = ("_ns", "_s", "_hz", "_bytes", "_T", "_uT", "_rad_s")
+    counts = {"count", "gaps", "duplicate_stamps", "nan_count"}
+
+    def numeric_keys(obj, key=""):
+        if isinstance(obj, dict):
+            return [k2 for k, v in obj.items() for k2 in numeric_keys(v, k)]
+        if isinstance(obj, list):
+            return [k2 for v in obj for k2 in numeric_keys(v, key)]
+        return [key] if isinstance(obj, (int, float)) and not isinstance(obj, bool) else []
+
+    keys = numeric_keys({k: v for k, v in info.items() if k != "metadata"})   # metadata: the log's own strings
+    assert keys and all(k.endswith(unit_suffixes) or k in counts for k in keys), sorted(set(keys))
+    # and the values are in those units: the orbit log is 300 s of a 100 Hz gyro and a 10 Hz magnetometer
+    # (the simulator's defaults; 1e-9 relative is float rounding of the ns stamps)
+    assert info["roles"]["gyro"] == "/imu" and info["roles"]["mag"] == "/mag"
+    assert info["span"]["duration_s"] == pytest.approx(300.0, rel=1e-9)
+    assert info["span"]["end_ns"] - info["span"]["start_ns"] == 300_000_000_000
+    imu, mag = info["topics"]["/imu"], info["topics"]["/mag"]
+    assert imu["rate_hz"] == pytest.approx(100.0, rel=1e-9) and imu["median_period_s"] == pytest.approx(0.01, rel=1e-9)
+    assert mag["rate_hz"] == pytest.approx(10.0, rel=1e-9) and imu["count"] == 30_001
+    u = info["units"]
+    # the field in tesla and microtesla agree; at the simulated orbit's ~500 km IGRF gives 18-55 uT
+    # (equator to pole), a unit slip (nT, gauss) would be off by 10^3 or more
+    assert u["mag_median_uT"] == pytest.approx(u["mag_median_T"] * 1e6, rel=1e-12)
+    assert 18.0 < u["mag_median_uT"] < 55.0
+    # the body rate in rad/s: the orbit's slow tumble is a few deg/s (0.02-0.2 rad/s), not 57x that (deg/s)
+    assert 0.02 < u["gyro_median_rad_s"] < 0.2
 
 
 def test_run_writes_output_summary_and_keeps_input(orbit_log, tmp_path, capsys):
@@ -185,3 +212,14 @@ def test_characterize_noise_file_feeds_simulate_and_run(tmp_path, capsys):
     rc, out, err = _run(capsys, "run", str(sim2), "--noise", str(noise), "--no-check", "-o", str(tmp_path / "f.mcap"),
                         "--json", str(js))
     assert rc == 0, err
+    # the noise file's numbers reached the run: the summary's model lists each with the file as its source
+    import yaml
+    nf = yaml.safe_load(text)
+    model = {m["name"]: m for m in json.loads(js.read_text())["model"]}
+    expect = {"gyro_noise_density": (np.rad2deg(nf["gyroscope_noise_density"]), "deg/s/sqrt(Hz)"),
+              "gyro_bias_random_walk": (nf["gyroscope_random_walk"], "rad/s^2/sqrt(Hz)"),
+              "mag_sigma": (nf["magnetometer_noise_sigma_T"] * 1e9, "nT")}
+    for name, (value, unit) in expect.items():
+        m = model[name]
+        assert noise.name in m["source"] and m["unit"] == unit, m
+        assert m["value"] == pytest.approx(value, rel=1e-12), m        # unit conversion only: float rounding

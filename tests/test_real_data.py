@@ -132,6 +132,37 @@ def test_broad_isam2(broad):
     _broad_case(broad, "isam2")
 
 
+def _readme_broad_headline_deg(trial: str) -> float:
+    """The README's headline RMSE for a BROAD trial: its defaults table ("ours (isam2, defaults)")."""
+    import re
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    label = r"BROAD 02, RMSE / final bias error" if trial == "02" else r"BROAD 05"
+    m = re.search(r"^\| " + re.escape(label) + r" \| ([0-9.]+) deg", readme, re.M)
+    assert m, f"README.md: expected a defaults-table row '| {label} | <rmse> deg ...', found none"
+    return float(m.group(1))
+
+
+@pytest.mark.parametrize("tr", ["02", "05"])
+def test_readme_broad_headline(tr):
+    # the README's headline on BROAD: isam2 with the tool's defaults, as `fusion run LOG --frame enu
+    # --declination 0` runs it (the library call the CLI makes), scored the benchmark's way over the
+    # movement samples at every gyro sample; ~13 s (02) and ~6 s (05). The threshold is the README's own
+    # number to the digits it prints (+ half its last digit): a change that loses accuracy must update it
+    _need(BROAD[tr])
+    from fusion.api import estimate
+    from logs.importers.broad import read_broad
+    claim_deg = _readme_broad_headline_deg(tr)
+    trial = read_broad(BROAD[tr])
+    run = estimate(trial.meas, "isam2", frame="enu", declination_deg=0.0, check=False)
+    # an attitude at every gyro sample, stamped at the time the sample stands for (the stamp minus the
+    # gyro's delay): scored against the truth of that sample, as benchmarks/bench_peers.py does
+    delay_ns = int(round(run.setup.config.gyro_delay_s * 1e9))
+    assert np.array_equal(run.dense.t_ns, trial.meas.gyro_t_ns - delay_ns)
+    rmse = broad_rmse_deg(trial, run.dense.q_ref_body_wxyz)
+    print(f"\nBROAD {tr} isam2 defaults: RMSE {rmse:.3f} deg (README {claim_deg:.2f})")
+    assert rmse < claim_deg + 0.005, f"BROAD {tr}: RMSE {rmse:.3f} deg, README claims {claim_deg:.2f}"
+
+
 def test_broad_import_command(tmp_path):
     _need(BROAD["02"])
     from fusion.importcli import add_parsers
@@ -224,9 +255,14 @@ def test_px4_compare_sets_our_estimate_beside_ekf2(px4_logs, tmp_path, capsys):
         # measured 0.09 / 0.09 deg tilt and 0.23 / 0.36 deg heading RMS; bounds: a few times that, well
         # below what a wrong frame convention gives (tens of degrees)
         assert ref["tilt_diff_rms_deg"] < 0.5 and ref["heading_diff_rms_deg"] < 1.5
-        # the bias is weakly observable in 32 s: our final 1-sigma is 15 / 15 / 31 deg/h (batch), so the
-        # difference to EKF2's is bounded at 4 of those sigmas (measured 4.5 / -7.3 / -35.8 deg/h)
-        assert np.all(np.abs(ref["bias_diff_final_deg_h"]) < 4 * np.array([15.0, 15.0, 31.0]))
+        # the bias is weakly observable in 32 s: the difference to EKF2's is bounded at 4 of our own final
+        # 1-sigma (the same options through the library call `fusion compare` makes; a Gaussian passes 4 sigma
+        # with p = 6e-5 per axis; EKF2's own error adds to the difference, its bias having settled longer)
+        from fusion.api import estimate
+        own = estimate(meas, name, keyframe_dt_s=KEYFRAME_DT_S, mag_model="yaw", check=False)
+        sigma_deg_h = np.asarray(own.summary["gyro_bias_sigma_final_deg_h"])
+        assert np.all(np.abs(ref["bias_diff_final_deg_h"]) < 4 * sigma_deg_h), (ref["bias_diff_final_deg_h"],
+                                                                                 sigma_deg_h)
 
 
 # ----------------------------------------------------------------------------- ROS 2 MCAP end to end

@@ -148,7 +148,20 @@ def test_stream_restarts_after_a_gyro_gap_instead_of_integrating(tmp_path, capsy
                  "--json", str(js)]) == 0
     out = capsys.readouterr().out
     s = json.loads(js.read_text())
-    assert s["gated"]["gyro_gap_restarts"] == 1 and s["gated"]["mag_in_gyro_gap"] > 250   # ~300 at 10 Hz
+    # the 30 s gap holds 30 s x 10 Hz = 300 magnetometer samples (+-1 at the edges); each one strictly between
+    # the gyro samples either side is counted, none attached across the gap
+    g_kept = meas.gyro_t_ns[keep]
+    j = int(np.searchsorted(g_kept, meas.gyro_t_ns[0] + 400_000_000_000))
+    m_t = meas.mag_t_ns[np.all(np.isfinite(meas.b_body_T), axis=1)]
+    in_gap = int(np.sum((m_t > g_kept[j - 1]) & (m_t < g_kept[j])))
+    assert abs(in_gap - 30.0 * 10.0) <= 1
+    assert s["gated"]["gyro_gap_restarts"] == 1
+    # none is used: the stream drops every one, as in the gap or, for those within the gap threshold after
+    # the last gyro sample (max(gap_s, 10 periods) = 0.5 s = 5 samples, before the gap is known), as outside
+    # the gyro span (the batch path counts all of them as in the gap)
+    n_gap = s["gated"]["mag_in_gyro_gap"]
+    assert in_gap - 0.5 * 10.0 - 1 <= n_gap <= in_gap
+    assert s["dropped"]["mag_outside_gyro_span"] >= in_gap - n_gap
     est = read_fused(tmp_path / "o.mcap")
     err, _ = attitude_error_ref_rad(est, meas.truth)
     ang = np.degrees(np.linalg.norm(err, axis=1))
