@@ -2,7 +2,8 @@
 estimators on them and the numbers beside their bounds (``fusion.thesis_bounds``); the table and the
 figures are in ``fusion.thesis_report``.
 
-HMC5883L magnetometer) and its 50 ms sampling (gyro and magnetometer at 20 Hz), each number set
+The thesis's experiments rerun on simulated data with its sensors (MPU6050 gyro, HMC5883L
+magnetometer) and its 50 ms sampling (gyro and magnetometer at 20 Hz), each number set
 beside the physical bound for those sensors.
 
 Experiments (``run_thesis``), all on the simulator's ``lab-static`` / ``lab-turn`` scenarios, frame
