@@ -104,7 +104,10 @@ def read_px4(path, *, start_utc: Optional[str] = None, site: Optional[Site] = No
     if not os.path.exists(name):
         raise LogError(f"{name}: expected a PX4 ULog file, got no such file")
     try:
-        ulog = ULog(name, _TOPICS)
+        # our own handle, closed on every path: pyulog opens a file name itself and leaves it open when parsing
+        # raises (a ResourceWarning that pytest reports as an unraisable exception)
+        with open(name, "rb") as handle:
+            ulog = ULog(handle, _TOPICS)
     except Exception as exc:   # pyulog raises ULogException, struct.error, IndexError... on bad input
         raise LogError(f"{name}: expected a PX4 ULog file (pyulog), got an unreadable file: "
                        f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
