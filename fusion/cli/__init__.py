@@ -16,8 +16,7 @@ from fusion.errors import FusionError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fusion.cli import campaign, characterize, compare, imports, info, live, report, run, simulate
-    from fusion.thesis import add_parser as add_thesis_parser
+    from fusion.cli import campaign, characterize, compare, imports, info, live, report, run, simulate, thesis
     p = argparse.ArgumentParser(prog="fusion", description="Gyro + magnetometer attitude and gyro-drift estimation "
                                 "in a GTSAM factor graph against IGRF-14.")
     p.add_argument("--debug", action="store_true", help="show a traceback on errors")
@@ -27,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_parser(sub)
     compare.add_parser(sub)
     characterize.add_parser(sub)
-    add_thesis_parser(sub)
+    thesis.add_parser(sub)
     live.add_parser(sub)
     report.add_parsers(sub)
     imports.add_parsers(sub)
