@@ -695,10 +695,36 @@ def _truth_bias(meas, t_ns):
     return truth_bias_at(meas.truth, t_ns) if meas.truth is not None else None
 
 
-def _score_rows(trial: BroadTrial, idx: np.ndarray, q: np.ndarray, b: Optional[np.ndarray]):
-    """RMSE total / tilt at sample indices ``idx`` (movement & tracked ones), bias errors vs rest mean."""
-    ok = trial.movement[idx] & np.all(np.isfinite(trial.q_true_wxyz[idx]), 1)
-    ang, tilt = angle_errors_deg(q[ok], trial.q_true_wxyz[idx][ok])
+def truth_at_times(trial: BroadTrial, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The optical truth at arbitrary stamps ``t_ns`` (int64 ns on the log's clock), slerped between the two
+    IMU samples around each stamp (BROAD's truth is synchronised with the IMU samples), and the mask of
+    stamps that count: both neighbours tracked (finite) and both in ``movement``. An estimate whose stamp
+    is not a sample stamp (ours: the gyro stamps less the modelled gyro delay, half a sample by default) is
+    compared with the truth at ITS time: rounding such a stamp to a sample index is off by up to a whole
+    sample, and numpy's round-half-to-even makes a half-sample shift alternate between the two neighbours
+    (3.5 ms of timing error on every other sample: ~0.4 deg at BROAD's 2 rad/s)."""
+    from scipy.spatial.transform import Rotation
+    t_s = np.asarray(trial.meas.gyro_t_ns[:len(trial.imu)], dtype=np.int64)
+    t = np.asarray(t_ns, dtype=np.int64)
+    i = np.clip(np.searchsorted(t_s, t, side="right") - 1, 0, len(t_s) - 2)
+    a = (t - t_s[i]).astype(float) / (t_s[i + 1] - t_s[i]).astype(float)
+    inside = (a >= 0.0) & (a <= 1.0)
+    q0, q1 = trial.q_true_wxyz[i], trial.q_true_wxyz[i + 1]
+    ok = inside & np.all(np.isfinite(q0), 1) & np.all(np.isfinite(q1), 1)
+    ok &= trial.movement[i] & trial.movement[i + 1]
+    q = np.full((len(t), 4), np.nan)
+    if ok.any():
+        R0, R1 = _rot(q0[ok]), _rot(q1[ok])
+        Ri = R0 * Rotation.from_rotvec((R0.inv() * R1).as_rotvec() * np.clip(a[ok], 0.0, 1.0)[:, None])
+        q[ok] = Ri.as_quat()[:, [3, 0, 1, 2]]
+    return q, ok
+
+
+def _score_rows(trial: BroadTrial, t_ns: np.ndarray, q: np.ndarray, b: Optional[np.ndarray]):
+    """RMSE total / tilt at stamps ``t_ns`` against the truth at those stamps (``truth_at_times``; movement
+    & tracked ones), bias errors vs rest mean."""
+    q_true, ok = truth_at_times(trial, t_ns)
+    ang, tilt = angle_errors_deg(q[ok], q_true[ok])
     nan_pct = 100.0 * float(np.mean(~np.isfinite(ang))) if ang.size else float("nan")
     b_fin = b_rms = None
     if b is not None:
@@ -744,8 +770,7 @@ def _our_rows(trial: BroadTrial, name: str, config, suffix: str) -> list[tuple]:
                    (est.filtered, f"{name}{suffix}, filtered (ours)")):
         if e is None:
             continue
-        idx = np.rint((e.t_ns - trial.meas.gyro_t_ns[0]) * (trial.rate_hz * 1e-9)).astype(int)
-        r = _score_rows(trial, np.clip(idx, 0, n - 1), e.q_ref_body_wxyz, e.gyro_bias_body_rad_s)
+        r = _score_rows(trial, e.t_ns, e.q_ref_body_wxyz, e.gyro_bias_body_rad_s)
         counts = e.diagnostics.get("counts", {}) or {}
         note = f"gravity factors {counts['gravity_used']}" if counts.get("gravity_used") else ""
         if name == "thesis-kf":
@@ -809,7 +834,7 @@ def section_broad(trials: list[BroadTrial], args) -> str:
                 rows.append((label, f"failed: `{type(exc).__name__}: {str(exc)[:60]}`", "", "", "", "", "", "", ""))
                 continue
             wall = time.perf_counter() - t0
-            r = _score_rows(trial, np.arange(n), out.q_enu_sensor_wxyz, out.bias_rad_s)
+            r = _score_rows(trial, trial.meas.gyro_t_ns[:n], out.q_enu_sensor_wxyz, out.bias_rad_s)
             note = "bias: final integral term" if key == "ahrs-mahony" else ""
             rows.append((label,) + _fmt_score(r) + (fmt(wall, ".1f"), note))
         crop = f", cropped to {args.broad_max_s:.0f} s of movement" if args.broad_max_s else ""

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from factors import R, gravity
+from factors import R, gravity, mag_heading
 from fusion.calibrate import (apply_mag_calibration, calibration_from_dict, fit_mag_calibration,
                               load_mag_calibration, real_sensor_noise, save_mag_calibration)
 from fusion.errors import ConfigError, EstimationError
@@ -128,7 +128,7 @@ def test_mag_heading_factor_zero_at_truth_and_jacobian(frame):
     b_ref = b_ned if frame == "ned" else np.array([b_ned[1], b_ned[0], -b_ned[2]])
     Rm = Rotation.from_rotvec([0.2, -0.4, 2.0]).as_matrix()
     m_body = Rm.T @ b_ref
-    fac = gravity.mag_heading_factor(R(0), m_body, b_ref, frame, math.radians(2.0))
+    fac = mag_heading.mag_heading_factor(R(0), m_body, b_ref, frame, math.radians(2.0))
     assert abs(fac.unwhitenedError(_values(Rm))[0]) < 1e-12
     vals = _values(Rm @ Rotation.from_rotvec([0.05, -0.02, 0.04]).as_matrix())
     np.testing.assert_allclose(analytic_whitened_jacobian(fac, vals), numerical_whitened_jacobian(fac, vals),

@@ -86,14 +86,14 @@ def test_a_named_profile_keeps_its_numbers():
 
 
 def test_a_log_that_names_no_sensor_gets_its_numbers_from_the_data():
-    # the same orbit without a sensor_profile: no low-pass delay (half a sample only, the midpoint hold),
+    # the same orbit without a sensor_profile: no low-pass delay (one sample: the interval ending at a stamp),
     # a wide bias prior, the MPU6050's density from the data (0.005 deg/s/sqrt(Hz): within 20 %, the
     # Hadamard pool's truncation and the DLPF's residual correlation at tau = 0.25 s), the HMC5883L's
     # ~200 nT per-sample noise (within 10 %), IGRF in orbit, and each number's source named
     meas = dataclasses.replace(simulate("orbit", duration_s=600.0, seed=SEED), sensor_profile={})
     st = resolve(meas, RunOptions())
     c = st.config
-    assert c.gyro_delay_s == pytest.approx(0.5 / 100.0)
+    assert c.gyro_delay_s == pytest.approx(1.0 / 100.0)
     assert c.gyro_bias_prior_sigma_rad_s == pytest.approx(math.radians(3.0))
     assert abs(math.degrees(c.gyro_noise_density_rad_s_sqrt_hz) / 0.005 - 1.0) < 0.2
     hmc = config_from_profiles(get_gyro_profile("mpu6050"), get_mag_profile("hmc5883l"), 100.0).mag_sigma_T

@@ -39,7 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from factors import B, H, R
-from factors import bias_random_walk, gravity, gyro, heading, magnetometer, priors, rest
+from factors import bias_random_walk, gravity, gyro, heading, mag_heading, magnetometer, priors, rest
 from fusion import field, frames
 from fusion.errors import EstimationError
 from fusion.estimators import gates
@@ -542,12 +542,12 @@ class GraphBuilder:
 
     def _add_yaw_factor(self, graph, j: int, moved: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray) -> None:
         """``mag_model='yaw'``: one heading factor per keyframe from the mean of its samples (already in
-        keyframe j's body frame), projected with the ESTIMATED attitude (factors/gravity.py); the tilt
+        keyframe j's body frame), projected with the ESTIMATED attitude (factors/mag_heading.py); the tilt
         is left to the gravity factors."""
         b_ref = b_ref_T.mean(axis=0)
         b_h = math.hypot(b_ref[0], b_ref[1])
         sigma_rad = float(np.sqrt(np.mean(sig_T**2) / len(moved))) / b_h
-        graph.add(gravity.mag_heading_factor(R(j), moved.mean(axis=0), b_ref, self.config.frame, sigma_rad))
+        graph.add(mag_heading.mag_heading_factor(R(j), moved.mean(axis=0), b_ref, self.config.frame, sigma_rad))
 
     def _add_heading_factor(self, graph, j: int, moved: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray) -> None:
         """One thesis compass heading per keyframe: the mean of its samples (already in keyframe j's

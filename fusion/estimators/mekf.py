@@ -67,7 +67,7 @@ without an accelerometer it is never applied.
 
 With ``mag_model='yaw'`` (ground logs whose tilt the gravity update holds) the magnetometer update is
 the scalar heading of the measured field in the estimated attitude against the reference declination
-(the graph's factors/gravity.py ``mag_heading_factor``)::
+(the graph's factors/mag_heading.py ``mag_heading_factor``)::
 
     y = wrap(psi(R_hat b_meas) - psi(b_ref)) = g^T [v x] eps + w,   v = R_hat b_meas,
     g = d psi / d v,   w ~ N(0, (mag_sigma_T / |b_ref horizontal|)^2)

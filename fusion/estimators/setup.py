@@ -32,6 +32,7 @@ from fusion.types import Measurements
 UNKNOWN_BIAS_PRIOR_RAD_S = math.radians(3.0)   # consumer MEMS datasheets: zero-rate offset up to +-5 deg/s (a phone: 4)
 UNKNOWN_BIAS_PRIOR_SOURCE = ("default: an unknown MEMS gyro's turn-on spread (datasheets: zero-rate offset up to "
                              "+-5 deg/s)")
+UNKNOWN_GYRO_DELAY_SAMPLES = 1.0              # a sample averages the interval ending at its stamp (resolve)
 FIELD_MODELS = ("auto", "igrf", "local")
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
 # magDipTh 10 deg, magCurrentTau 0.05 s ~ a 0.1 s moving mean, magMinUndisturbedTime 0.5 s,
@@ -156,9 +157,13 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         delay = lowpass_delay_s(gp, rate) + 0.5 / rate
         rows.append(ModelNumber("gyro_delay", delay * 1e3, "ms", f"{src}: its low-pass at {rate:.0f} Hz + half a sample"))
     else:
-        delay = 0.5 / rate
+        # an unknown gyro's sample is taken as the mean rate over the interval that ENDS at its stamp (a MEMS
+        # gyro's decimation filter averages its internal samples; the integration convention of VQF, x-io
+        # Fusion and Madgwick, q_k = q_k-1 Exp(w_k dt)): held over [t_k - dt, t_k), one sample of delay
+        delay = UNKNOWN_GYRO_DELAY_SAMPLES / rate
         rows.append(ModelNumber("gyro_delay", delay * 1e3, "ms", "default: no low-pass assumed (the log names no "
-                                "gyro we know); half a sample for the midpoint hold"))
+                                "gyro we know); one sample: each sample the mean rate over the interval ending at "
+                                "its stamp"))
     est_g = None                          # the density curve is computed only where the data must decide
     if options.noise_from_log or gyro_name is None:
         if nm is not None:
