@@ -699,10 +699,10 @@ def truth_at_times(trial: BroadTrial, t_ns: np.ndarray) -> tuple[np.ndarray, np.
     """The optical truth at arbitrary stamps ``t_ns`` (int64 ns on the log's clock), slerped between the two
     IMU samples around each stamp (BROAD's truth is synchronised with the IMU samples), and the mask of
     stamps that count: both neighbours tracked (finite) and both in ``movement``. An estimate whose stamp
-    is not a sample stamp (ours: the gyro stamps less the modelled gyro delay, half a sample by default) is
-    compared with the truth at ITS time: rounding such a stamp to a sample index is off by up to a whole
-    sample, and numpy's round-half-to-even makes a half-sample shift alternate between the two neighbours
-    (3.5 ms of timing error on every other sample: ~0.4 deg at BROAD's 2 rad/s)."""
+    is not a sample stamp (ours: the gyro stamps less the modelled gyro delay, fusion.estimators.setup) is
+    compared with the truth at ITS time: rounding such a stamp to a sample index is off by half a sample or
+    more (a whole one where round-half-to-even alternates between the neighbours), 0.2-0.4 deg at BROAD's
+    2 rad/s (tests/test_bench_scoring.py). The peers' stamps are the sample stamps: their truth is exact."""
     from scipy.spatial.transform import Rotation
     t_s = np.asarray(trial.meas.gyro_t_ns[:len(trial.imu)], dtype=np.int64)
     t = np.asarray(t_ns, dtype=np.int64)
