@@ -81,6 +81,19 @@ def gravity_factor(key_R: int, f_body_m_s2: np.ndarray, up_ref_unit: np.ndarray,
                                     gtsam.Unit3(f / n))
 
 
+def moved_specific_force(omega_body_rad_s: np.ndarray, accel_body_m_s2: np.ndarray, sample_t_ns: np.ndarray,
+                         end_t_ns: int, bias_hat_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Held samples [t_0, end) moved into the body frame at ``end_t_ns`` with the gyro's partial rotations.
+
+    Returns (moved (M, 3) m/s^2 of the finite rows, mask (N,) of those rows)."""
+    t = np.asarray(sample_t_ns, dtype=np.int64)
+    q = np.append(t, np.int64(end_t_ns))
+    dR = gyro.partial_rotations(omega_body_rad_s, t, int(end_t_ns), q, bias_hat_rad_s)
+    to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])            # DeltaR(t_i -> t_end) = dR_full^T dR_i
+    ok = np.all(np.isfinite(accel_body_m_s2), axis=1)
+    return np.einsum("nij,nj->ni", to_end[ok], accel_body_m_s2[ok]), ok
+
+
 def window_specific_force(omega_body_rad_s: np.ndarray, accel_body_m_s2: np.ndarray, sample_t_ns: np.ndarray,
                           end_t_ns: int, bias_hat_rad_s: np.ndarray) -> tuple[np.ndarray, float, int, float]:
     """Mean specific force of held samples [t_0, end) moved into the body frame at ``end_t_ns``.
@@ -89,15 +102,10 @@ def window_specific_force(omega_body_rad_s: np.ndarray, accel_body_m_s2: np.ndar
     the RMS distance of the moved samples from their mean). Rows with a NaN component are left out;
     with none left the mean is NaN.
     """
-    t = np.asarray(sample_t_ns, dtype=np.int64)
-    q = np.append(t, np.int64(end_t_ns))
-    dR = gyro.partial_rotations(omega_body_rad_s, t, int(end_t_ns), q, bias_hat_rad_s)
-    to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])            # DeltaR(t_i -> t_end) = dR_full^T dR_i
-    ok = np.all(np.isfinite(accel_body_m_s2), axis=1)
     rate = float(np.mean(np.linalg.norm(omega_body_rad_s - bias_hat_rad_s, axis=1)))
-    if not ok.any():
+    if not np.all(np.isfinite(accel_body_m_s2), axis=1).any():
         return np.full(3, np.nan), rate, 0, math.nan
-    moved = np.einsum("nij,nj->ni", to_end[ok], accel_body_m_s2[ok])
+    moved, ok = moved_specific_force(omega_body_rad_s, accel_body_m_s2, sample_t_ns, end_t_ns, bias_hat_rad_s)
     f = moved.mean(axis=0)
     return f, rate, int(ok.sum()), float(np.sqrt(np.mean(np.sum((moved - f) ** 2, axis=1))))
 

@@ -164,3 +164,57 @@ def test_a_dip_far_from_igrf_is_a_mount_error_not_a_building():
     b = np.asarray(st.config.ref_field_T)
     dip = lambda v: math.degrees(math.atan2(v[2], math.hypot(v[0], v[1])))  # noqa: E731
     assert abs(dip(b) - dip(igrf)) < 0.01
+
+
+def _rotating_imu(sigma_v_m_s: float, seed: int, duration_s: float = 200.0, rate_hz: float = 200.0):
+    """A sensor turning at 0.5 rad/s (never at rest) under gravity, plus a horizontal linear acceleration
+    whose velocity takes independent N(0, sigma_v^2) values per axis every 0.5 s and is linear between:
+    the half-window model of noise_id.gravity_direction_sigma, exactly."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * rate_hz)
+    t_ns = np.arange(n, dtype=np.int64) * int(1e9 / rate_hz)
+    t_s = t_ns * 1e-9
+    omega = np.array([0.2, -0.3, 0.35])                        # |omega| 0.5 rad/s: above VQF's rest rate
+    R_enu_body = Rotation.from_rotvec(t_s[:, None] * omega)    # constant body rate: R(t) = Exp(t omega)
+    knots_v = np.zeros((int(duration_s / 0.5) + 2, 3))
+    knots_v[:, :2] = rng.normal(0.0, sigma_v_m_s, (len(knots_v), 2))
+    a_enu = np.diff(knots_v, axis=0)[(t_s // 0.5).astype(int)] / 0.5     # dv/dt of the piecewise-linear v
+    g = 9.8
+    f_enu = a_enu + np.array([0.0, 0.0, g])                    # specific force: reads +g up at rest
+    accel = R_enu_body.inv().apply(f_enu) + rng.normal(0.0, 0.01, (n, 3))   # 0.01 m/s^2 white noise
+    return t_ns, np.tile(omega, (n, 1)), accel, g
+
+
+def test_gravity_direction_sigma_from_half_windows():
+    # the window mean's tilt error is (v_end - v_start)_perp / (T g): sqrt(2) sigma_v / (T g) per axis
+    sigma_v = 0.05
+    t_ns, w, a, g = _rotating_imu(sigma_v, seed=3)
+    est = noise_id.gravity_direction_sigma(t_ns, w, a, 1.0, g, 1.7, 0.5, math.radians(2.0))
+    expected = math.sqrt(2.0) * sigma_v / g
+    assert est is not None and est.windows >= 190
+    # 199 windows: the estimate's own sigma is ~3.5 %; 15 % is > 4 of them
+    assert abs(est.value / expected - 1.0) < 0.15, (math.degrees(est.value), math.degrees(expected))
+    assert abs(est.sigma / est.value - 1.0 / (2.0 * math.sqrt(est.windows))) < 1e-12
+    # no linear acceleration: only the white noise is left, 0.01 m/s^2 over 100-sample halves (~0.008 deg)
+    t_ns, w, a, g = _rotating_imu(0.0, seed=4)
+    quiet = noise_id.gravity_direction_sigma(t_ns, w, a, 1.0, g, 1.7, 0.5, math.radians(2.0))
+    assert math.degrees(quiet.value) < 0.02
+    # a still sensor: every window at rest, nothing to estimate
+    still = noise_id.gravity_direction_sigma(t_ns, np.zeros_like(w), np.tile([0.0, 0.0, g], (len(t_ns), 1)), 1.0,
+                                             g, 1.7, 0.5, math.radians(2.0))
+    assert still is None
+
+
+def test_the_gravity_sigma_row_of_an_unknown_sensor():
+    # the handheld walk (bmi160, no profile named): a walking person's accelerations leave the window means
+    # degrees off gravity, far above the rest sigma; the row names its source and the config carries it
+    meas = dataclasses.replace(simulate("handheld", duration_s=40.0, seed=SEED), sensor_profile={})
+    st = resolve(meas, RunOptions(frame="enu"))
+    rows = {m.name: m for m in st.model}
+    assert rows["gravity_sigma"].source.startswith("estimated from this log")
+    assert st.config.gravity_sigma_rad == pytest.approx(math.radians(rows["gravity_sigma"].value))
+    assert st.config.gravity_sigma_rad > 3.0 * st.config.gravity_rest_sigma_rad
+    # the same log with its profile named keeps the default, said to be one
+    named = resolve(simulate("handheld", duration_s=40.0, seed=SEED), RunOptions(frame="enu"))
+    assert {m.name: m for m in named.model}["gravity_sigma"].source.startswith("default")

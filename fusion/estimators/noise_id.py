@@ -20,6 +20,18 @@ error (a building's field, another field model in orbit) is not white: it shows 
 |B_meas| - |B_ref| beyond the white noise, and is treated as common to the samples of one keyframe
 (those samples together count as one measurement of the disturbed field).
 
+Gravity direction, in motion: a gravity factor (factors/gravity.py) takes the mean specific force of a
+keyframe window moved into one body frame. Averaged in one frame, a linear acceleration contributes its
+window mean, (v_end - v_start) / T, which tilts the measured "up" by its horizontal part over g. Its size
+is read off each window's two halves, moved into the same frame, without the attitude: with independent
+velocities at the window's start, middle and end (sigma_v per axis), the whole mean has variance
+2 sigma_v^2 / T^2 and the difference of the half means, d = 2 (2 v_mid - v_start - v_end) / T, has
+24 sigma_v^2 / T^2, so var(mean) = var(d) / 12 per axis; d's part across the measured "up" (two axes) gives
+the tilt: sigma_tilt^2 = mean |d_perp|^2 / 24 / g^2, over the windows in motion below the gravity factor's
+rate gate (all of them, not only those that pass its magnitude gate: that gate cuts the vertical part,
+never the horizontal one). Windows at rest are left out (they get the rest sigma). The halves are moved
+with the raw gyro (no bias yet): an unknown bias b adds |g| b T / 2 to d, so the sigma errs on the large side.
+
 The local field on the ground: indoors the field is not IGRF's. Its magnitude is the median |B_meas|;
 its dip below the horizontal is measured against gravity (the angle between the specific force at low
 dynamics and the field, which does not depend on the attitude); the declination stays IGRF's (or the
@@ -181,3 +193,47 @@ def local_field(b_body_T: np.ndarray, dip: tuple | None, b_ref_model_T: np.ndarr
     b = np.zeros(3)
     b[i_n], b[i_e], b[2] = h * math.cos(decl), h * math.sin(decl), down * z
     return LocalField(tuple(float(v) for v in b), mag, mag_sig, dip_deg, dip_sig, int(len(m)))
+
+
+GRAVITY_MIN_WINDOWS = 10       # windows in motion needed to estimate the gravity-direction sigma
+
+
+def gravity_direction_sigma(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, accel_body_m_s2: np.ndarray,
+                            window_s: float, g_m_s2: float, max_rate_rad_s: float, rest_spread_m_s2: float,
+                            rest_rate_rad_s: float) -> NoiseEstimate | None:
+    """Per-axis sigma (rad) of the measured 'up' of a keyframe window in motion (module docstring), from
+    non-overlapping windows of ``window_s`` below the rate gate and not at rest; None with fewer than
+    ``GRAVITY_MIN_WINDOWS`` of them."""
+    from factors import gravity
+    t = np.asarray(gyro_t_ns, dtype=np.int64)
+    if len(t) < 4:
+        return None
+    edges = np.searchsorted(t, np.arange(int(t[0]), int(t[-1]), int(round(window_s * 1e9)), dtype=np.int64))
+    zero = np.zeros(3)
+    d_perp2 = []
+    for i0, i1 in zip(edges[:-1], edges[1:]):
+        if i1 - i0 < 4:
+            continue
+        w, a = omega_body_rad_s[i0:i1], accel_body_m_s2[i0:i1]
+        rate = float(np.mean(np.linalg.norm(w, axis=1)))
+        if not rate < max_rate_rad_s:
+            continue
+        moved, ok = gravity.moved_specific_force(w, a, t[i0:i1], int(t[i1]), zero)
+        if len(moved) < 4:
+            continue
+        f = moved.mean(axis=0)
+        spread = float(np.sqrt(np.mean(np.sum((moved - f) ** 2, axis=1))))
+        if gravity.is_rest(spread, rate, rest_spread_m_s2, rest_rate_rad_s):
+            continue
+        h = len(moved) // 2
+        d = moved[:h].mean(axis=0) - moved[h:].mean(axis=0)
+        up = f / np.linalg.norm(f)
+        d_perp = d - (d @ up) * up
+        d_perp2.append(float(d_perp @ d_perp))
+    if len(d_perp2) < GRAVITY_MIN_WINDOWS:
+        return None
+    value = math.sqrt(float(np.mean(d_perp2)) / 24.0) / g_m_s2
+    # the mean of N squares of a 2-dof Gaussian: relative sigma 1 / sqrt(N) of the variance, half that of sigma
+    return NoiseEstimate(value, value / (2.0 * math.sqrt(len(d_perp2))),
+                         f"half-window differences of the moved specific force over {window_s:g} s windows in motion",
+                         len(d_perp2))

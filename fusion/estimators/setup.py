@@ -253,6 +253,12 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
                                 "or of the dip against gravity (x |B|), beyond the white noise, shared by a keyframe's samples"))
         rows.append(ModelNumber("mag_sigma", mag_sigma * 1e9, "nT", f"white noise and the field model error over "
                                 f"{per_kf:.0f} samples per keyframe"))
+    # --- gravity direction (ground logs with an accelerometer)
+    if ground and meas.accel_body_m_s2 is not None and over.get("gravity", True):
+        grow, gsig = _gravity_sigma(meas, base, kf_dt, gyro_name is None)
+        rows.append(grow)
+        if gsig is not None:
+            over["gravity_sigma_rad"] = gsig
     kw = dict(gyro_delay_s=delay, gyro_noise_density_rad_s_sqrt_hz=gyro_nd,
               gyro_bias_rw_rad_s2_sqrt_hz=max(rw, 1e-9), gyro_bias_prior_sigma_rad_s=max(prior, 1e-6),
               mag_sigma_T=mag_sigma)
@@ -269,6 +275,29 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         warns.append(f"{meas.source}: the log names no sensor profile we have ({what}): model numbers estimated from "
                      f"the data or defaults, each with its source under 'model' in the summary")
     return Setup(config, tuple(rows), tuple(warns), (gyro_name, mag_name))
+
+
+def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, from_data: bool):
+    """(ModelNumber row, sigma rad or None to keep the default) of the gravity factors in motion: estimated
+    from the log (noise_id.gravity_direction_sigma) for a sensor we do not know, never below the rest
+    sigma (a window in motion is no better than one at rest: the accelerometer's bias is in both)."""
+    from factors import gravity
+    from fusion.estimators import graph
+    default = ModelNumber("gravity_sigma", math.degrees(base.gravity_sigma_rad), "deg",
+                          f"default: a gated {base.gravity_gate_m_s2:g} m/s^2 horizontal acceleration over g")
+    if not from_data:
+        return default, None
+    ok = np.all(np.isfinite(meas.omega_body_rad_s), axis=1)
+    est = noise_id.gravity_direction_sigma(meas.gyro_t_ns[ok], meas.omega_body_rad_s[ok], meas.accel_body_m_s2[ok],
+                                           kf_dt_s, graph.local_gravity_m_s2(meas), base.gravity_max_rate_rad_s,
+                                           gravity.REST_SPREAD_M_S2, gravity.REST_RATE_RAD_S)
+    if est is None:
+        return dataclasses.replace(default, source=default.source + f" (fewer than {noise_id.GRAVITY_MIN_WINDOWS} "
+                                   "windows in motion to estimate it)"), None
+    sigma = max(est.value, base.gravity_rest_sigma_rad)
+    floor = "; the rest sigma, the estimate being below it" if sigma > est.value else ""
+    return ModelNumber("gravity_sigma", math.degrees(sigma), "deg", f"estimated from this log ({est.method}, "
+                       f"{est.windows} windows{floor})", math.degrees(est.sigma)), sigma
 
 
 def _has_rest(meas: Measurements) -> bool:
