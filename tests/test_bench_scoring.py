@@ -1,8 +1,8 @@
 """The BROAD benchmark's scoring (benchmarks/bench_peers.py ``truth_at_times`` / ``_score_rows``): an
 estimate is compared with the truth at ITS OWN stamp, slerped between the samples around it.
 
-Our estimates carry the gyro stamps less the modelled gyro delay (setup.py: one sample for a sensor we do not
-know), so they fall between the truth samples. Rounding such a stamp to a sample index is off by half a sample
+Our estimates carry the gyro stamps less the modelled gyro delay (setup.py: half a sample for a sensor we do
+not know), so they fall between the truth samples. Rounding such a stamp to a sample index is off by half a sample
 or more (a whole one where round-half-to-even alternates between the neighbours); on BROAD (2 rad/s, 3.5 ms
 samples) the scoring alone moved our RMSE by 0.1 deg and our tilt by 0.1 deg.
 """

@@ -32,7 +32,6 @@ from fusion.types import Measurements
 UNKNOWN_BIAS_PRIOR_RAD_S = math.radians(3.0)   # consumer MEMS datasheets: zero-rate offset up to +-5 deg/s (a phone: 4)
 UNKNOWN_BIAS_PRIOR_SOURCE = ("default: an unknown MEMS gyro's turn-on spread (datasheets: zero-rate offset up to "
                              "+-5 deg/s)")
-UNKNOWN_GYRO_DELAY_SAMPLES = 1.0              # a sample averages the interval ending at its stamp (resolve)
 FIELD_MODELS = ("auto", "igrf", "local")
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
 # magDipTh 10 deg, magCurrentTau 0.05 s ~ a 0.1 s moving mean, magMinUndisturbedTime 0.5 s,
@@ -157,13 +156,9 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         delay = lowpass_delay_s(gp, rate) + 0.5 / rate
         rows.append(ModelNumber("gyro_delay", delay * 1e3, "ms", f"{src}: its low-pass at {rate:.0f} Hz + half a sample"))
     else:
-        # an unknown gyro's sample is taken as the mean rate over the interval that ENDS at its stamp (a MEMS
-        # gyro's decimation filter averages its internal samples; the integration convention of VQF, x-io
-        # Fusion and Madgwick, q_k = q_k-1 Exp(w_k dt)): held over [t_k - dt, t_k), one sample of delay
-        delay = UNKNOWN_GYRO_DELAY_SAMPLES / rate
+        delay = 0.5 / rate
         rows.append(ModelNumber("gyro_delay", delay * 1e3, "ms", "default: no low-pass assumed (the log names no "
-                                "gyro we know); one sample: each sample the mean rate over the interval ending at "
-                                "its stamp"))
+                                "gyro we know); half a sample for the midpoint hold"))
     est_g = None                          # the density curve is computed only where the data must decide
     if options.noise_from_log or gyro_name is None:
         if nm is not None:
@@ -279,8 +274,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
 
 def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, from_data: bool):
     """(ModelNumber row, sigma rad or None to keep the default) of the gravity factors in motion: estimated
-    from the log (noise_id.gravity_direction_sigma) for a sensor we do not know, never below the rest
-    sigma (a window in motion is no better than one at rest: the accelerometer's bias is in both)."""
+    from the log (noise_id.gravity_direction_sigma) for a sensor we do not know, never below the default."""
     from factors import gravity
     from fusion.estimators import graph
     default = ModelNumber("gravity_sigma", math.degrees(base.gravity_sigma_rad), "deg",
@@ -294,10 +288,16 @@ def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, fr
     if est is None:
         return dataclasses.replace(default, source=default.source + f" (fewer than {noise_id.GRAVITY_MIN_WINDOWS} "
                                    "windows in motion to estimate it)"), None
-    sigma = max(est.value, base.gravity_rest_sigma_rad)
-    floor = "; the rest sigma, the estimate being below it" if sigma > est.value else ""
-    return ModelNumber("gravity_sigma", math.degrees(sigma), "deg", f"estimated from this log ({est.method}, "
-                       f"{est.windows} windows{floor})", math.degrees(est.sigma)), sigma
+    # only ever widened: the half-window model takes the velocities at a window's start, middle and end as
+    # independent, and periodic motion breaks that (measured against truth: 1.65x low on the simulated walk,
+    # 1.25x low on BROAD's hand-held rotation), so an estimate below the gate-derived default is not trusted
+    # to tighten it; above it (violent motion: horizontal accelerations the magnitude gate cannot see) it is
+    if est.value <= base.gravity_sigma_rad:
+        return dataclasses.replace(default, source=default.source + f" (estimated from this log: "
+                                   f"{math.degrees(est.value):.2g} +- {math.degrees(est.sigma):.1g} deg, {est.method}, "
+                                   f"{est.windows} windows; below the default, which is kept)"), None
+    return ModelNumber("gravity_sigma", math.degrees(est.value), "deg", f"estimated from this log ({est.method}, "
+                       f"{est.windows} windows)", math.degrees(est.sigma)), est.value
 
 
 def _has_rest(meas: Measurements) -> bool:
