@@ -42,6 +42,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from factors.gyro import exp_jr
 from fusion.estimators.jit import maybe_njit
 
 CALIB_DIM = 10
@@ -80,32 +81,6 @@ def calib_vector(calib) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- accumulation
-
-@maybe_njit
-def exp_jr(v, R, Jr):
-    """Rodrigues: Exp(v) into R and the right Jacobian Jr(v) into Jr (Taylor series below 1e-4 rad)."""
-    x, y, z = v[0], v[1], v[2]
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-8:
-        a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
-    else:
-        th = math.sqrt(th2)
-        a, b, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2, (th - math.sin(th)) / (th2 * th)
-    # K = skew(v), K^2 = v v^T - th2 I
-    kxy, kxz, kyz = x * y, x * z, y * z
-    R[0, 0] = 1.0 + b * (x * x - th2)
-    R[1, 1] = 1.0 + b * (y * y - th2)
-    R[2, 2] = 1.0 + b * (z * z - th2)
-    Jr[0, 0] = 1.0 + c * (x * x - th2)
-    Jr[1, 1] = 1.0 + c * (y * y - th2)
-    Jr[2, 2] = 1.0 + c * (z * z - th2)
-    R[0, 1], R[1, 0] = b * kxy - a * z, b * kxy + a * z
-    R[0, 2], R[2, 0] = b * kxz + a * y, b * kxz - a * y
-    R[1, 2], R[2, 1] = b * kyz - a * x, b * kyz + a * x
-    Jr[0, 1], Jr[1, 0] = c * kxy + b * z, c * kxy - b * z
-    Jr[0, 2], Jr[2, 0] = c * kxz - b * y, c * kxz + b * y
-    Jr[1, 2], Jr[2, 1] = c * kyz + b * x, c * kyz - b * x
-
 
 @maybe_njit
 def rate_map(w, G):

@@ -1,7 +1,8 @@
 """Magnetometer field factor: the measured body field against the IGRF reference field rotated into
 the body frame (GTSAM ``MagFactor1``), with an optional hard-iron offset state (a ``CustomFactor``).
 
-Model (nT inside the factor, for conditioning; tesla at the API boundary)::
+Model (nT inside the factor, for conditioning; tesla at the API boundary; the field factors are
+pre-whitened, see ``field_factors``)::
 
     b_meas_body(t) = R_ref_body(t)^T b_ref(t) + h_body + v,     v ~ N(0, sigma^2 I)
 
@@ -45,19 +46,49 @@ def noise_model(sigma_T: float, huber_k: float = 0.0):
     return base
 
 
+_UNIT_MODELS: dict = {}
+
+
+def _unit_model(huber_k: float):
+    """The one unit-sigma model (Huber with ``huber_k`` > 0) every pre-whitened field factor shares."""
+    m = _UNIT_MODELS.get(huber_k)
+    if m is None:
+        m = _UNIT_MODELS[huber_k] = noise_model(1.0 / NT_PER_T, huber_k)
+    return m
+
+
+def field_factors(key_R: int, b_meas_kf_body_T: np.ndarray, b_ref_T: np.ndarray, sigma_T,
+                  huber_k: float = 0.0) -> list:
+    """Built-in (fast, no Python callback) field factors on keyframe attitude ``key_R``, one per row.
+
+    ``b_meas_kf_body_T`` (n, 3) are the samples already moved into the keyframe's body frame, ``b_ref_T``
+    (n, 3) their reference field, ``sigma_T`` (n,) or a scalar their noise; ``huber_k`` > 0 makes the
+    noise robust (see ``noise_model``). Each factor is pre-whitened: measurement and field scale divided
+    by its sigma and one shared unit-sigma model, so its whitened error (what the solvers use, Huber's
+    weight included) is that of ``MagFactor1(measured, scale, direction, 0, Isotropic(sigma))`` to
+    rounding, without a noise model built per sample; its unwhitened error is in sigmas, not nT.
+    """
+    b_ref_nT = np.asarray(b_ref_T, dtype=float).reshape(-1, 3) * NT_PER_T
+    scale_nT = np.sqrt(np.einsum("ni,ni->n", b_ref_nT, b_ref_nT))
+    sig_nT = np.broadcast_to(np.asarray(sigma_T, dtype=float) * NT_PER_T, scale_nT.shape)
+    if not (np.all(scale_nT > 0.0) and np.all(sig_nT > 0.0)):
+        raise ValueError(f"field factor: expected |b_ref| > 0 and sigma > 0, got {scale_nT.min()} nT, "
+                         f"{sig_nT.min() / NT_PER_T} T")
+    meas_w = (np.asarray(b_meas_kf_body_T, dtype=float).reshape(-1, 3) * (NT_PER_T / sig_nT)[:, None]).tolist()
+    scale_w = (scale_nT / sig_nT).tolist()
+    model, zero = _unit_model(float(huber_k)), np.zeros(3)
+    if len(b_ref_nT) > 1 and np.all(b_ref_nT == b_ref_nT[0]):     # a fixed site: one direction for all
+        u = gtsam.Unit3(b_ref_nT[0] / scale_nT[0])
+        return [gtsam.MagFactor1(key_R, m, s, u, zero, model) for m, s in zip(meas_w, scale_w)]
+    dirs = (b_ref_nT / scale_nT[:, None]).tolist()
+    return [gtsam.MagFactor1(key_R, m, s, gtsam.Unit3(np.array(d)), zero, model)
+            for m, s, d in zip(meas_w, scale_w, dirs)]
+
+
 def field_factor(key_R: int, b_meas_kf_body_T: np.ndarray, b_ref_T: np.ndarray,
                  sigma_T: float, huber_k: float = 0.0) -> gtsam.MagFactor1:
-    """A built-in (fast, no Python callback) field factor on keyframe attitude ``key_R``.
-
-    ``b_meas_kf_body_T`` is the sample already moved into the keyframe's body frame; ``huber_k`` > 0
-    makes the noise model robust (see ``noise_model``).
-    """
-    b_ref_nT = np.asarray(b_ref_T, dtype=float) * NT_PER_T
-    scale_nT = float(np.linalg.norm(b_ref_nT))
-    if not scale_nT > 0.0 or not sigma_T > 0.0:
-        raise ValueError(f"field factor: expected |b_ref| > 0 and sigma > 0, got {scale_nT} nT, {sigma_T} T")
-    return gtsam.MagFactor1(key_R, np.asarray(b_meas_kf_body_T, dtype=float) * NT_PER_T, scale_nT,
-                            gtsam.Unit3(b_ref_nT / scale_nT), np.zeros(3), noise_model(sigma_T, huber_k))
+    """One sample's field factor (``field_factors`` for a single row)."""
+    return field_factors(key_R, b_meas_kf_body_T, b_ref_T, sigma_T, huber_k)[0]
 
 
 def _hard_iron_error(b_meas_kf_nT, b_ref_nT, dR, this, values, jacobians):

@@ -81,7 +81,7 @@ def test_field_factor_zero_at_truth_and_jacobian(rotvec):
     f = magnetometer.field_factor(R(0), b_meas, B_REF_NED_T, 200e-9)
     vals = gtsam.Values()
     vals.insert(R(0), R_true)
-    np.testing.assert_allclose(f.unwhitenedError(vals), 0.0, atol=1e-9)   # nT: float rounding of ~5e4
+    np.testing.assert_allclose(f.unwhitenedError(vals), 0.0, atol=1e-9)   # sigmas (pre-whitened): rounding of ~250
     vals2 = gtsam.Values()
     vals2.insert(R(0), R_true.retract(np.array([0.01, -0.02, 0.03])))
     np.testing.assert_allclose(analytic_whitened_jacobian(f, vals2), numerical_whitened_jacobian(f, vals2),

@@ -325,6 +325,14 @@ def local_gravity_m_s2(meas: Measurements) -> float:
     return gravity.G0_M_S2
 
 
+def _skew_rows(v: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) cross-product matrices of the rows of v (``frames.skew`` of each)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
+
+
 INNOVATION_CHI2_3DOF = 21.1     # chi-square(3) upper 1e-4 tail: a Gaussian sample is rejected 1 in 10,000
 INNOVATION_REOPEN_S = 30.0      # after this long rejecting everything, trust the magnetometer again
 
@@ -336,6 +344,7 @@ class GraphBuilder:
         self.prob = prob
         self.config = config
         self.params = gyro.rotation_params(config.gyro_noise_density_rad_s_sqrt_hz)
+        gyro.warm_up()               # the compiled kernels loaded now, not in the first update
         self.use_gravity = "gravity_used" in prob.counts
         self.up_ref = gravity.up_ref(config.frame) if self.use_gravity else None
         self.meas = None
@@ -425,13 +434,12 @@ class GraphBuilder:
             return self.mag_keep[j]
         R_pred, P_ref = self._pred
         pred = b_ref @ R_pred                                   # R^T b_ref, row form
-        r = moved - pred
-        keep = np.ones(len(r), bool)
-        for i in range(len(r)):
-            Bx = frames.skew(b_ref[i])
-            S = sig[i] ** 2 * np.eye(3) + Bx @ P_ref @ Bx.T     # residual about the reference axes
-            r_ref = R_pred @ r[i]
-            keep[i] = float(r_ref @ np.linalg.solve(S, r_ref)) <= INNOVATION_CHI2_3DOF
+        r_ref = (moved - pred) @ R_pred.T                       # residual about the reference axes
+        Bx = _skew_rows(b_ref)                                  # (n, 3, 3), all samples at once
+        S = np.einsum("nij,jk,nlk->nil", Bx, P_ref, Bx)
+        S[:, (0, 1, 2), (0, 1, 2)] += (sig ** 2)[:, None]
+        d2 = np.einsum("ni,ni->n", r_ref, np.linalg.solve(S, r_ref[:, :, None])[:, :, 0])
+        keep = d2 <= INNOVATION_CHI2_3DOF
         t_j = int(self.prob.kf_t_ns[j])
         if keep.any():
             self._rejecting_since = None
@@ -534,11 +542,12 @@ class GraphBuilder:
         if cfg.mag_model == "yaw":
             self._add_yaw_factor(graph, j, moved, sig, b_ref)
             return
-        for i, (m, bref, s) in enumerate(zip(moved, b_ref, sig)):
-            if cfg.hard_iron:
+        if cfg.hard_iron:
+            for i, (m, bref, s) in enumerate(zip(moved, b_ref, sig)):
                 graph.add(magnetometer.hard_iron_field_factor(R(j), H(0), m, bref, to_end[i], float(s)))
-            else:
-                graph.add(magnetometer.field_factor(R(j), m, bref, float(s), cfg.mag_huber_k))
+        else:
+            for f in magnetometer.field_factors(R(j), moved, b_ref, sig, cfg.mag_huber_k):
+                graph.add(f)
 
     def _add_yaw_factor(self, graph, j: int, moved: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray) -> None:
         """``mag_model='yaw'``: one heading factor per keyframe from the mean of its samples (already in
