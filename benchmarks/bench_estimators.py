@@ -22,7 +22,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from factors import B, R  # noqa: E402
 from fusion.estimators import config_from_profiles, get_estimator  # noqa: E402
-from fusion.estimators.graph import GraphBuilder, align, build_problem, prior_graph  # noqa: E402
+from fusion.estimators.alignment import align  # noqa: E402
+from fusion.estimators.graph import GraphBuilder, prior_graph  # noqa: E402
+from fusion.estimators.problem import build_problem  # noqa: E402
 from fusion.estimators.fixed_lag import make_fixed_lag_loop  # noqa: E402
 from fusion.estimators.isam2 import IncrementalGraph  # noqa: E402
 from fusion.estimators.graph import isam2_params  # noqa: E402

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from fusion.estimators import config_from_profiles  # noqa: E402
 from fusion.estimators import mekf  # noqa: E402
-from fusion.estimators.graph import build_problem  # noqa: E402
+from fusion.estimators.problem import build_problem  # noqa: E402
 from fusion.simulate.profiles import get_gyro_profile, get_mag_profile  # noqa: E402
 from fusion.simulate.scenarios import simulate  # noqa: E402
 

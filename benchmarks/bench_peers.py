@@ -383,7 +383,7 @@ def declination_check(meas, config) -> tuple[bool, float]:
     """Does ``declination_deg=0`` change our reference field (is the option wired in)? And the IGRF
     declination at the site (deg): the heading offset ours carry when it is not."""
     from fusion import field
-    from fusion.estimators.graph import build_problem
+    from fusion.estimators.problem import build_problem
     short = slice_meas(meas, 1.0)
     decl = field.field_summary(meas.site.lat_deg, meas.site.lon_deg, meas.site.alt_m,
                                int(meas.gyro_t_ns[0])).declination_deg
@@ -837,7 +837,9 @@ def section_scaling(meas, config, plot_path: str) -> str:
     """iSAM2 / fixed-lag per-update latency against keyframes, from loops that keep every update."""
     import gtsam
     from fusion.estimators.fixed_lag import make_fixed_lag_loop
-    from fusion.estimators.graph import GraphBuilder, align, build_problem, isam2_params
+    from fusion.estimators.alignment import align
+    from fusion.estimators.graph import GraphBuilder, isam2_params
+    from fusion.estimators.problem import build_problem
     from fusion.estimators.isam2 import IncrementalGraph
     prob = build_problem(meas, config)
     al = align(prob, meas, config)

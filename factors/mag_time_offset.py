@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 
 from factors.gyro import exp_jr
-from factors.gyro_calibration import CALIB_DIM, I_TIME_OFFSET, calib_vector, correction_matrix, rate_map
+from factors.gyro_calibration import I_TIME_OFFSET, calib_vector, correction_matrix, rate_map
 from fusion.estimators.jit import maybe_njit
 
 NT_PER_T = 1e9

@@ -54,8 +54,9 @@ def graph_marginals_at_truth(meas, config) -> dict:
     ``prior_cov_ref_rad2`` (the alignment's attitude prior the graph was given)."""
     import gtsam
     from factors import B, R
-    from fusion.estimators.graph import (GraphBuilder, align, build_problem, cov_body_to_ref, initial_values,
-                                         prior_graph)
+    from fusion.estimators.alignment import align
+    from fusion.estimators.graph import GraphBuilder, cov_body_to_ref, initial_values, prior_graph
+    from fusion.estimators.problem import build_problem
     from fusion.estimators.batch import run_with_big_stack
     from fusion.metrics import truth_attitude_at, truth_bias_at
     prob = build_problem(meas, config)

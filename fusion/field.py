@@ -11,7 +11,11 @@ check dates themselves (tests use exact dates).
 from __future__ import annotations
 
 import datetime as _dt
+import functools
+import hashlib
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,12 +59,26 @@ def field_ned_nT(lat_deg, lon_deg, alt_m, t_ns) -> np.ndarray:
     out = np.empty(lat.shape + (3,))
     for idx, date in _day_groups(t):
         # a fixed site (every point of the day the same): one evaluation, the same numbers broadcast
-        same = len(idx) > 1 and all(np.all(v[idx] == v[idx[0]]) for v in (lat, lon, alt))
-        at = idx[:1] if same else idx
-        be, bn, bu = _ppigrf().igrf(lon[at], lat[at], alt[at] / 1000.0, date)
+        same = len(idx) == 1 or all(np.all(v[idx] == v[idx[0]]) for v in (lat, lon, alt))
+        if same:
+            out[idx] = _point_ned_nT(float(lat[idx[0]]), float(lon[idx[0]]), float(alt[idx[0]]), date)
+            continue
+        be, bn, bu = _ppigrf().igrf(lon[idx], lat[idx], alt[idx] / 1000.0, date)
         out[idx, 0] = np.asarray(bn).reshape(-1)
         out[idx, 1] = np.asarray(be).reshape(-1)
         out[idx, 2] = -np.asarray(bu).reshape(-1)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _point_ned_nT(lat_deg: float, lon_deg: float, alt_m: float, date: _dt.datetime) -> np.ndarray:
+    """One point's field on one date (a fixed site): cached, because every ppigrf call reads and
+    interpolates its coefficient file (~0.1 s) and a ground log asks for its site's field more than once
+    (the setup's local-field check, then the estimator's Problem)."""
+    be, bn, bu = _ppigrf().igrf(np.array([lon_deg]), np.array([lat_deg]), np.array([alt_m]) / 1000.0, date)
+    out = np.array([float(np.asarray(bn).reshape(-1)[0]), float(np.asarray(be).reshape(-1)[0]),
+                    -float(np.asarray(bu).reshape(-1)[0])])
+    out.setflags(write=False)
     return out
 
 
@@ -174,7 +192,8 @@ def orbit_field_eci_T(orbit: Orbit, t_ns, grid_s: float = ORBIT_FIELD_GRID_S) ->
     t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
     if len(t_ns) == 0:
         return np.empty((0, 3))
-    return _on_grid(t_ns, grid_s, lambda t: field_eci_T(t, orbit_eci(orbit, t)[0]))
+    return _on_grid(t_ns, grid_s, lambda t: field_eci_T(t, orbit_eci(orbit, t)[0]),
+                    key=("orbit", orbit.tle_line1, orbit.tle_line2, "eci"))
 
 
 # ----------------------------------------------------------------------------- measurements -> B_ref
@@ -229,15 +248,60 @@ def reference_field_T(meas: Measurements, frame: str, t_ns) -> np.ndarray:
         # Along an orbit the bound of orbit_field_eci_T holds; the track's velocity also steps at each
         # fix (~8 m/s for 8.4 m/s^2 of gravity over 1 s), a kink of ~0.1 nT/s in dB/dt (0.012 nT/m along
         # track at 500 km), which linear interpolation on a 1 s grid follows within h/4 x 0.1 = 0.03 nT
-        return _on_grid(t_ns, ORBIT_FIELD_GRID_S, lambda t: _reference_field_T(meas, frame, t))
+        return _on_grid(t_ns, ORBIT_FIELD_GRID_S, lambda t: _reference_field_T(meas, frame, t),
+                        key=_position_key(meas, frame))
 
 
-def _on_grid(t_ns: np.ndarray, grid_s: float, evaluate) -> np.ndarray:
+GRID_CACHE_ENTRIES = 4          # grids kept (a day at 1 s is 2 MiB); least recently used dropped first
+_grid_cache: "OrderedDict[tuple, tuple[int, int, np.ndarray]]" = OrderedDict()
+_grid_lock = threading.Lock()
+
+
+def _cached_grid(key, g_lo: int, n_grid: int, step_ns: int, evaluate) -> np.ndarray:
+    """``evaluate`` on the grid g_lo + i step_ns, i < n_grid, or a slice of a cached grid of the same
+    ``key`` (position and frame) and step that covers it: a log's field is asked for more than once
+    (the setup's checks, the estimator's Problem, the output's residuals) on nested sets of stamps.
+    Grid values are per point, so a slice is the value a fresh evaluation gives (to the 1e-16 rounding
+    of ppigrf's vectorised sums, whose order depends on the array's length)."""
+    with _grid_lock:
+        for (k, step), (lo, n, b) in _grid_cache.items():
+            if k == key and step == step_ns and lo <= g_lo and g_lo + n_grid * step_ns <= lo + n * step_ns:
+                _grid_cache.move_to_end((k, step))
+                i = (g_lo - lo) // step_ns
+                return b[i:i + n_grid]
+    b_grid = np.asarray(evaluate(g_lo + np.arange(n_grid, dtype=np.int64) * step_ns), dtype=float)
+    b_grid.setflags(write=False)
+    with _grid_lock:
+        old = _grid_cache.get((key, step_ns))
+        if old is None or old[1] < n_grid:
+            _grid_cache[(key, step_ns)] = (g_lo, n_grid, b_grid)
+            _grid_cache.move_to_end((key, step_ns))
+            while len(_grid_cache) > GRID_CACHE_ENTRIES:
+                _grid_cache.popitem(last=False)
+    return b_grid
+
+
+def _position_key(meas: Measurements, frame: str):
+    """What the reference field along ``meas`` depends on besides time: the position source and frame."""
+    src = position_source(meas)
+    if src == "orbit":
+        return ("orbit", meas.orbit.tle_line1, meas.orbit.tle_line2, frame)
+    if src == "gnss":
+        g = meas.gnss
+        h = hashlib.blake2b(digest_size=16)
+        for a in (g.t_ns, g.lat_deg, g.lon_deg, g.alt_m):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return ("gnss", h.hexdigest(), frame)
+    return ("site", meas.site.lat_deg, meas.site.lon_deg, meas.site.alt_m, frame)
+
+
+def _on_grid(t_ns: np.ndarray, grid_s: float, evaluate, key=None) -> np.ndarray:
     """``evaluate(t)`` (N, 3) on the UTC multiples of ``grid_s`` around t_ns, interpolated linearly to t_ns.
 
     The grid is anchored to absolute time, not to the first stamp, and used for any number of stamps:
     a log estimated in 60 s blocks (``fusion live``, ``fusion run --stream``) then gets bit for bit the
     numbers of the whole log at once (grid values per point, exact integer ns differences in np.interp).
+    With a ``key`` (what else the values depend on) the grid is cached (``_cached_grid``).
     """
     step_ns = int(round(grid_s * 1e9))
     if len(t_ns) == 0 or step_ns <= 0:
@@ -245,7 +309,10 @@ def _on_grid(t_ns: np.ndarray, grid_s: float, evaluate) -> np.ndarray:
     g_lo = (int(t_ns.min()) // step_ns) * step_ns
     n_grid = (int(t_ns.max()) - g_lo) // step_ns + 2          # the last grid point after the last stamp
     grid_ns = g_lo + np.arange(n_grid, dtype=np.int64) * step_ns
-    b_grid = evaluate(grid_ns)
+    if key is None:
+        b_grid = evaluate(grid_ns)
+    else:
+        b_grid = _cached_grid(key, g_lo, n_grid, step_ns, evaluate)
     x = (t_ns - g_lo).astype(float)                   # relative ns: integers, exact in float64 for ~100 days
     xp = (grid_ns - g_lo).astype(float)
     return np.stack([np.interp(x, xp, b_grid[:, i]) for i in range(3)], axis=-1)

@@ -412,7 +412,7 @@ class StreamProblem:
         """The buffer (nothing forgotten yet) through ``graph.build_problem``: the batch Problem of the
         data so far (what ``graph.align`` reads) and its Measurements. ``position`` supplies the site,
         orbit or GNSS track of the reference field."""
-        from fusion.estimators.graph import build_problem
+        from fusion.estimators.problem import build_problem
         from fusion.types import Measurements
         if self.gyro_t_ns.base != 0 or self.mag_t_ns.base != 0:
             raise EstimationError("live: the alignment snapshot needs the whole buffer, rows were forgotten")
@@ -520,7 +520,7 @@ class LiveEstimator:
                 and len(mag_t_ns):
             # no gyro in this delivery: rows later than a gap's length after the last gyro sample may lie in
             # a gap (known when the gyro resumes): held back, never attached across it
-            from fusion.estimators.graph import gyro_gap_threshold_s
+            from fusion.estimators.problem import gyro_gap_threshold_s
             thr_ns = gyro_gap_threshold_s(self.config, self._gyro_period_ns * 1e-9) * 1e9
             late = mag_t_ns > self._last_gyro_raw_ns + thr_ns
             if late.any():
@@ -554,7 +554,7 @@ class LiveEstimator:
 
     def _gap_index(self, g: np.ndarray) -> Optional[int]:
         """Index of the first gyro stamp of the delivery that follows a gap (None without one)."""
-        from fusion.estimators.graph import gyro_gap_threshold_s
+        from fusion.estimators.problem import gyro_gap_threshold_s
         if not len(g):
             return None
         if self._gyro_period_ns is None:
@@ -641,7 +641,7 @@ class LiveEstimator:
         self._checked_at = (n_g, n_m)
         g_t = p.gyro_t_ns.array()
         if p.accel is not None and cfg.frame in ("ned", "enu"):
-            from fusion.estimators.graph import align_accel_end, align_specific_force
+            from fusion.estimators.alignment import align_accel_end, align_specific_force
             i1 = align_accel_end(g_t, 0, complete=False)
             if i1 is None:
                 return False
@@ -671,7 +671,8 @@ class LiveEstimator:
     def _start(self) -> Update:
         import gtsam
 
-        from fusion.estimators.graph import GraphBuilder, align, isam2_params
+        from fusion.estimators.alignment import align
+        from fusion.estimators.graph import GraphBuilder, isam2_params
         from fusion.estimators.isam2 import IncrementalGraph
         t_start = time.perf_counter()
         cfg = self.config
@@ -938,7 +939,7 @@ def _with_reference(blocks: Iterator[Block], position, config) -> Iterator[Block
     """Attach the IGRF reference at each block's magnetometer epochs (ahead of delivery), with
     ``config.declination_deg`` applied as ``graph.build_problem`` does (sample by sample)."""
     from fusion import field
-    from fusion.estimators import graph
+    from fusion.estimators.problem import with_declination
     declination = getattr(config, "declination_deg", None)
     for blk in blocks:
         if config.ref_field_T is None and blk.b_ref_T is not None:   # the source knows it (fusion.live_serial)
@@ -951,7 +952,7 @@ def _with_reference(blocks: Iterator[Block], position, config) -> Iterator[Block
         else:
             b_ref = field.reference_field_T(position, config.frame, blk.mag_t_ns)
         if declination is not None and len(b_ref):
-            b_ref = graph.with_declination(b_ref, config.frame, declination)
+            b_ref = with_declination(b_ref, config.frame, declination)
         blk.b_ref_T = b_ref
         yield blk
 

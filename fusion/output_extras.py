@@ -7,7 +7,7 @@ Magnetometer residual at magnetometer epoch m (body axes, tesla):
 
     r_m = b_meas_m - (R_ref_body(t_m)^T b_ref_m + h)
 
-with b_ref_m the reference field the estimator used (``fusion.estimators.graph.build_problem``: IGRF in
+with b_ref_m the reference field the estimator used (``fusion.estimators.problem.build_problem``: IGRF in
 the run's frame, or the configured local field and declination; the samples the estimator dropped, NaN
 or gated by the magnitude gate, are left out), R_ref_body(t_m) the estimate slerped to the stamp (from the
 attitude at every gyro sample when given, else from the estimator's epochs) and h the estimated
@@ -36,8 +36,11 @@ from fusion.types import Estimate, FusedExtras, Measurements
 def mag_residuals_T(att: Estimate, meas: Measurements, config, hard_iron_T=None) -> tuple[np.ndarray, np.ndarray]:
     """(t_ns (M,), r_body_T (M, 3)) at the magnetometer epochs the estimator used that lie inside the
     attitude's span (module docstring)."""
-    from fusion.estimators.graph import build_problem
-    # the rest-interval search adds nothing to the field and the samples used: skipped
+    from fusion.estimators.problem import build_problem
+    # the samples the estimator used, by the estimator's own selection (one code path); the reference
+    # field along them comes from fusion.field's grid / site cache (the estimator asked for it first), so
+    # this costs ~0.1 s per simulated hour, not a second IGRF evaluation. The rest-interval search adds
+    # nothing to the field and the samples used: skipped
     prob = build_problem(meas, config.replace(rest_detection=False) if getattr(config, "rest_detection", False)
                          else config)
     t = prob.mag_t_ns

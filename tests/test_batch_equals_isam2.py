@@ -22,7 +22,8 @@ from scipy.spatial.transform import Rotation
 
 from fusion.estimators import get_estimator
 from fusion.estimators.bias_point import bias_point_error_rad
-from fusion.estimators.graph import GraphBuilder, build_problem
+from fusion.estimators.graph import GraphBuilder
+from fusion.estimators.problem import build_problem
 from fusion.estimators.setup import RunOptions, resolve
 from fusion.frames import quat_wxyz_to_rotation
 from fusion.metrics import accuracy

@@ -18,7 +18,7 @@ from fusion.calibrate import (apply_mag_calibration, calibration_from_dict, fit_
                               load_mag_calibration, real_sensor_noise, save_mag_calibration)
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators import EstimatorConfig, get_estimator
-from fusion.estimators.graph import build_problem, with_declination
+from fusion.estimators.problem import build_problem, with_declination
 from fusion.importcli import add_parsers, apply_run_options, run_config_overrides
 from fusion.simulate import simulate
 from fusion.simulate.profiles import HMC5883L

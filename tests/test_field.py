@@ -151,3 +151,56 @@ def test_gnss_track_field_on_a_1s_grid_matches_direct_evaluation():
     err_nT = np.abs(got - direct).max() * 1e9
     # orbit_field_eci_T's 0.03 nT plus the fixes' velocity kinks (reference_field_T: 0.03 nT): < 0.1 nT
     assert 1e-6 < err_nT < 0.1, f"{err_nT:.4f} nT"
+
+
+def _count_ppigrf_calls(monkeypatch) -> list:
+    calls = []
+    real = field._ppigrf()
+
+    class Counting:
+        def igrf(self, *a, **k):
+            calls.append(len(np.atleast_1d(a[0])))
+            return real.igrf(*a, **k)
+
+        def igrf_gc(self, *a, **k):
+            calls.append(len(np.atleast_1d(a[0])))
+            return real.igrf_gc(*a, **k)
+    monkeypatch.setattr(field, "_ppigrf", lambda: Counting())
+    return calls
+
+
+def test_orbit_field_grid_is_cached_and_a_nested_request_is_bit_for_bit(monkeypatch):
+    orbit = field.circular_orbit_tle(520.0, 51.6, epoch_t_ns=T0_NS + 7 * 10**9)   # a TLE no other test uses
+    monkeypatch.setattr(field, "_grid_cache", type(field._grid_cache)())
+    calls = _count_ppigrf_calls(monkeypatch)
+    t = _orbit_stamps(T0_NS + 10 * 10**9, 600)
+    whole = field.orbit_field_eci_T(orbit, t)
+    assert len(calls) == 1                             # one ppigrf call on the 1 s grid
+    inner = t[(t > t[0] + 100 * 10**9) & (t < t[-1] - 50 * 10**9)]     # a nested set, as build_problem asks
+    got = field.orbit_field_eci_T(orbit, inner)
+    assert len(calls) == 1                             # served from the cached grid
+    monkeypatch.setattr(field, "_grid_cache", type(field._grid_cache)())
+    fresh = field.orbit_field_eci_T(orbit, inner)
+    assert len(calls) == 2
+    # a fresh evaluation on the shorter grid: the same numbers but for BLAS summation order in ppigrf
+    # (a 1e-16 relative rounding); the cached slice is exactly the whole evaluation's
+    np.testing.assert_allclose(got, fresh, rtol=1e-14, atol=0)
+    np.testing.assert_array_equal(got, whole[np.isin(t, inner)])
+    # another orbit (another key) is not served from this one's grid
+    other = field.circular_orbit_tle(520.0, 51.6, epoch_t_ns=T0_NS + 8 * 10**9)
+    field.orbit_field_eci_T(other, inner)
+    assert len(calls) == 3
+
+
+def test_site_field_is_evaluated_once_per_site_and_day(monkeypatch):
+    field._point_ned_nT.cache_clear()
+    calls = _count_ppigrf_calls(monkeypatch)
+    t = T0_NS + np.arange(600, dtype=np.int64) * 100_000_000
+    meas = Measurements(gyro_t_ns=t, omega_body_rad_s=np.zeros((len(t), 3)), mag_t_ns=t,
+                        b_body_T=np.zeros((len(t), 3)), site=Site(47.1, 8.5, 440.0))
+    a = field.reference_field_T(meas, "ned", t)
+    b = field.reference_field_T(meas, "ned", t[5:-3])              # the estimator's subset, as on a ground log
+    assert len(calls) == 1
+    np.testing.assert_array_equal(b, a[5:-3])
+    field.reference_field_T(meas, "ned", t + 86_400 * 10**9)       # the next UTC day: its own coefficients
+    assert len(calls) == 2

@@ -13,7 +13,7 @@ import pytest
 
 from fusion.errors import ConfigError, EstimationError, LogError
 from fusion.estimators import EstimatorConfig
-from fusion.estimators.graph import build_problem
+from fusion.estimators.problem import build_problem
 from fusion.importcli import add_parsers
 from logs.importers import write_imported
 from logs.importers.csv import read_csv

@@ -18,7 +18,7 @@ from fusion.errors import ConfigError
 from fusion.estimators import ESTIMATOR_NAMES, config_from_profiles, get_estimator
 from fusion.estimators import mekf as mekf_mod
 from fusion.estimators import thesis_kf
-from fusion.estimators.graph import build_problem
+from fusion.estimators.problem import build_problem
 from fusion.estimators.mekf import MEKFConfig, agreement, estimate_mekf, run_mekf
 from fusion.estimators.thesis_kf import (ThesisKFConfig, kalman_filter, rts_smoother, thesis_filter,
                                          thesis_transition)

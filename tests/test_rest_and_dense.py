@@ -130,7 +130,7 @@ def test_keyframes_by_motion_cap_the_rotation_per_interval():
     # a 100 Hz gyro turning at 90 deg/s for 2 s, then still for 3 s: with a 20 deg bound the turn gets a
     # keyframe every 20 deg (0.22 s, 22 samples: 9 intervals over 180 deg) and the still part one per
     # second (the time cap, 100 samples); no interval turns more than the bound plus one sample's 0.9 deg
-    from fusion.estimators.graph import keyframe_indices
+    from fusion.estimators.problem import keyframe_indices
     t = (np.arange(500) * 1e7).astype(np.int64)
     w = np.zeros((500, 3))
     w[:200, 2] = math.radians(90.0)

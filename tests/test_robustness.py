@@ -132,7 +132,7 @@ def test_mekf_gyro_gap_restarts_instead_of_integrating(gap_log, monkeypatch):
 
 @pytest.mark.skipif(not mekf_mod.HAVE_NUMBA, reason="numba not installed: only the numpy loop exists")
 def test_mekf_gap_restart_is_the_same_in_numba_and_numpy():
-    from fusion.estimators.graph import build_problem
+    from fusion.estimators.problem import build_problem
     from fusion.frames import quat_wxyz_to_rotation
     meas = simulate("orbit", duration_s=150.0, seed=6)
     t = (meas.gyro_t_ns - meas.gyro_t_ns[0]) * 1e-9

@@ -18,8 +18,10 @@ from fusion import timing
 from fusion.errors import EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
-from fusion.estimators.graph import (GraphBuilder, align, base_diagnostics, build_problem, cov_body_to_ref,
-                                     hard_iron_diagnostics, initial_values, make_estimate, prior_graph)
+from fusion.estimators.alignment import align
+from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
+                                     initial_values, make_estimate, prior_graph)
+from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 
 SOLVER_STACK_BYTES = 512 * 1024 * 1024

@@ -12,7 +12,9 @@ import gtsam
 
 from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
-from fusion.estimators.graph import GraphBuilder, align, base_diagnostics, build_problem, isam2_params
+from fusion.estimators.alignment import align
+from fusion.estimators.graph import GraphBuilder, base_diagnostics, isam2_params
+from fusion.estimators.problem import build_problem
 from fusion.estimators.isam2 import IncrementalGraph
 from fusion.types import Estimate, Measurements
 

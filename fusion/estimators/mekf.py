@@ -124,7 +124,8 @@ from scipy.spatial.transform import Rotation
 from fusion import frames
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
-from fusion.estimators.graph import align, build_problem
+from fusion.estimators.alignment import align
+from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 from fusion.units import DEG2RAD
 

@@ -279,26 +279,26 @@ def _model_field(meas: Measurements, frame: str, finite: np.ndarray) -> np.ndarr
 
 def _local_field(meas: Measurements, frame: str, declination_deg, use_gravity: bool, kf_dt_s: float):
     """(ref_field_T tuple, ModelNumber rows, warnings): the constant local field (noise_id.local_field)."""
-    from fusion.estimators import graph
+    from fusion.estimators import problem
     finite = np.all(np.isfinite(meas.b_body_T), axis=1)
     t, b = meas.mag_t_ns[finite], meas.b_body_T[finite]
     b_igrf = _model_field(meas, frame, finite)
     if declination_deg is not None:
-        b_igrf = graph.with_declination(b_igrf, frame, declination_deg)
+        b_igrf = problem.with_declination(b_igrf, frame, declination_deg)
     dip = None
     if meas.accel_body_m_s2 is not None and use_gravity:
-        g = graph.local_gravity_m_s2(meas)
+        g = problem.local_gravity_m_s2(meas)
         ok = np.all(np.isfinite(meas.omega_body_rad_s), axis=1)
-        d = graph.measured_dip_deg(meas.gyro_t_ns[ok], meas.omega_body_rad_s[ok], meas.accel_body_m_s2[ok], t, b, g,
+        d = problem.measured_dip_deg(meas.gyro_t_ns[ok], meas.omega_body_rad_s[ok], meas.accel_body_m_s2[ok], t, b, g,
                                    EstimatorConfig(frame=frame))
         if d is not None:
             dip = (d[0], d[2], d[1])
-    igrf_dip = float(np.median(graph._dip_of(b_igrf, frame)))
+    igrf_dip = float(np.median(problem._dip_of(b_igrf, frame)))
     warns = []
-    if dip is not None and abs(dip[0] - igrf_dip) > graph.DIP_TOLERANCE_DEG:
+    if dip is not None and abs(dip[0] - igrf_dip) > problem.DIP_TOLERANCE_DEG:
         # a building moves the dip by a few degrees (BROAD +1.3, a phone indoors -3); tens of degrees are
         # magnetometer axes that are not the accelerometer's (a mount rotation): that dip is not adopted
-        warns += graph.dip_warnings(meas.source or "measurements", dip[0], b_igrf, frame)
+        warns += problem.dip_warnings(meas.source or "measurements", dip[0], b_igrf, frame)
         dip_rejected, dip = dip[0], None
     else:
         dip_rejected = None
@@ -318,7 +318,7 @@ def _local_field(meas: Measurements, frame: str, declination_deg, use_gravity: b
                                 f"low-dynamics samples; IGRF-14 {igrf_dip:.1f} deg)", lf.dip_sigma_deg))
     else:
         why = ("the dip measured against gravity, {:.1f} deg, is more than {:g} deg from it: not adopted".format(
-               dip_rejected, graph.DIP_TOLERANCE_DEG) if dip_rejected is not None
+               dip_rejected, problem.DIP_TOLERANCE_DEG) if dip_rejected is not None
                else "no accelerometer to measure it against gravity")
         rows.append(ModelNumber("field_dip", igrf_dip, "deg", f"IGRF-14 ({why})"))
     if abs(lf.magnitude_T / igrf_mag - 1.0) > 0.05 or (lf.dip_deg is not None and abs(lf.dip_deg - igrf_dip) > 2.0):

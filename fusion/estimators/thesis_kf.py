@@ -74,7 +74,7 @@ from factors.heading import tilt_compensated_heading_rad
 from fusion import frames
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
-from fusion.estimators.graph import build_problem
+from fusion.estimators.problem import build_problem
 from fusion.estimators.jit import maybe_njit
 from fusion.types import Estimate, Measurements
 from fusion.units import DEG2RAD
