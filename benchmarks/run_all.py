@@ -37,6 +37,8 @@ BENCHMARKS: dict[str, tuple[list[str], list[str] | None, bool]] = {
     "bench_phones.py": ([], ["--quick"], True),       # the Inria phone trials (../shared/data/smartphones)
     # issue #17: each command end to end in its own process beside imufusion / VQF (one hour; --quick 10 min)
     "bench_end_to_end.py": ([], ["--quick"], True),
+    # issues #17 / #18: fusion live's update latency, 20 Hz serial board and --speed max, beside bare GTSAM
+    "bench_live_latency.py": ([], ["--serial-s", "120", "--orbit-s", "300"], False),
 }
 FULL_TIMEOUT_S = 3 * 3600.0
 QUICK_TIMEOUT_S = 170.0

@@ -128,6 +128,14 @@ def _partial(omega, dt, bias_hat, idx, frac_s):
     return out
 
 
+def _own(x) -> np.ndarray:
+    """A writable C-ordered float64 copy: numba compiles one specialisation per array layout and
+    writability, and two specialisations can round differently in the last bit (seen here: the same
+    samples from a read-only log and from a live stream's writable buffer gave alignments 1e-16 apart,
+    which tests/test_live.py's live == run check resolves), so every caller gets the same one."""
+    return np.array(x, dtype=np.float64, order="C", copy=True)
+
+
 def warm_up() -> None:
     """Compile (or load from the disk cache) the kernels now, not inside the first keyframe update."""
     w = np.zeros((2, 3))
@@ -148,10 +156,9 @@ def preintegrate(params: gtsam.PreintegratedRotationParams, omega_body_rad_s: np
                  dt_s: np.ndarray, bias_hat_rad_s: np.ndarray) -> gtsam.PreintegratedAhrsMeasurements:
     """Preintegrate gyro samples (n, 3) held for dt_s (n,) about the bias linearisation point (GTSAM's
     ``integrateMeasurement`` recursion in one compiled call: module docstring)."""
-    b = np.asarray(bias_hat_rad_s, dtype=float).reshape(3)
-    dR, D, cov, t_sum = _preintegrate(np.ascontiguousarray(omega_body_rad_s, dtype=float).reshape(-1, 3),
-                                      np.ascontiguousarray(dt_s, dtype=float).reshape(-1), b,
-                                      np.asarray(params.getGyroscopeCovariance(), dtype=float))
+    b = _own(bias_hat_rad_s).reshape(3)
+    dR, D, cov, t_sum = _preintegrate(_own(omega_body_rad_s).reshape(-1, 3), _own(dt_s).reshape(-1), b,
+                                      _own(params.getGyroscopeCovariance()))
     return gtsam.PreintegratedAhrsMeasurements(params, b, t_sum, gtsam.Rot3(dR), D, cov)
 
 
@@ -174,5 +181,5 @@ def partial_rotations(omega_body_rad_s: np.ndarray, sample_t_ns: np.ndarray, end
     query_t_ns = np.asarray(query_t_ns, dtype=np.int64)
     idx = np.clip(np.searchsorted(edges_ns, query_t_ns, side="right") - 1, 0, n - 1)
     frac_s = (query_t_ns - edges_ns[idx]) * 1e-9
-    return _partial(np.ascontiguousarray(omega_body_rad_s, dtype=float).reshape(-1, 3), dt_s,
-                    np.asarray(bias_hat_rad_s, dtype=float).reshape(3), idx.astype(np.int64), frac_s)
+    return _partial(_own(omega_body_rad_s).reshape(-1, 3), dt_s, _own(bias_hat_rad_s).reshape(3),
+                    idx.astype(np.int64), frac_s)
