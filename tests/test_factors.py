@@ -146,3 +146,56 @@ def test_attitude_prior_covariance_is_about_reference_axes():
     assert math.isclose(2 * f.error(vals), 0.25, rel_tol=1e-6)
     vals.update(R(0), gtsam.Rot3(Rotation.from_rotvec([0.005, 0, 0]).as_matrix() @ R0))
     assert math.isclose(2 * f.error(vals), 0.25, rel_tol=1e-6)   # (0.005/0.01)^2
+
+
+def test_compiled_preintegration_equals_gtsams_own_loop():
+    # factors/gyro.preintegrate runs GTSAM's recursion in a numba kernel: the same deltaR, bias Jacobian
+    # (seen through the factor's error at another bias) and covariance as integrateMeasurement sample by
+    # sample, to rounding (100 products of O(1) matrices: ~1e-15; 1e-12 fails any wrong sign or order)
+    params = gyro.rotation_params(ND)
+    # an anisotropic PSD (not one of ours): an isotropic one is unchanged by rotation and would not
+    # see a transposed rotation in the covariance recursion
+    params.setGyroscopeCovariance(ND**2 * np.diag([1.0, 4.0, 9.0]))
+    omega = 0.8 * RNG.standard_normal((100, 3))
+    dt = 0.01 + 1e-3 * RNG.random(100)                       # uneven steps, as from a serial host clock
+    b_hat = np.array([0.01, -0.02, 0.005])
+    got = gyro.preintegrate(params, omega, dt, b_hat)
+    ref = gtsam.PreintegratedAhrsMeasurements(params, b_hat)
+    for w, h in zip(omega, dt):
+        ref.integrateMeasurement(w, float(h))
+    np.testing.assert_allclose(got.deltaRij().matrix(), ref.deltaRij().matrix(), rtol=0, atol=1e-12)
+    # rounding relative to the covariance's size (off-diagonals of ~1e-3 of it, from the anisotropy)
+    cov_scale = float(np.max(np.diag(ref.preintMeasCov())))
+    np.testing.assert_allclose(got.preintMeasCov(), ref.preintMeasCov(), rtol=0, atol=1e-12 * cov_scale)
+    assert got.deltaTij() == pytest.approx(ref.deltaTij(), rel=1e-15)
+    vals = gtsam.Values()
+    vals.insert(R(0), gtsam.Rot3())
+    vals.insert(R(1), gtsam.Rot3.Expmap(np.array([0.1, -0.2, 0.3])))
+    vals.insert(B(0), b_hat + np.array([2e-3, -1e-3, 5e-4]))   # off the linearisation point: uses D_bias
+    e_got = gyro.gyro_factor(R(0), R(1), B(0), got).unwhitenedError(vals)
+    e_ref = gyro.gyro_factor(R(0), R(1), B(0), ref).unwhitenedError(vals)
+    np.testing.assert_allclose(e_got, e_ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("huber_k", [0.0, 2.5])
+def test_prewhitened_field_factors_equal_a_mag_factor_with_its_sigma(huber_k):
+    # field_factors divides measurement and scale by each sample's sigma and shares one unit model: the
+    # whitened error and the (Huber-weighted) error the solvers minimise are those of MagFactor1 with
+    # Isotropic(sigma), to rounding; one sample is 30 sigma off, inside Huber's linear part
+    R_true = gtsam.Rot3(Rotation.from_rotvec([0.3, -0.4, 1.1]).as_matrix())
+    b_ref = B_REF_NED_T * (1.0 + 0.01 * RNG.standard_normal((4, 3)))
+    sig = np.array([150e-9, 200e-9, 300e-9, 250e-9])
+    meas = np.array([R_true.unrotate(b) for b in b_ref]) + sig[:, None] * RNG.standard_normal((4, 3))
+    meas[2] += 30 * sig[2]
+    vals = gtsam.Values()
+    vals.insert(R(0), R_true.retract(np.array([0.01, 0.02, -0.01])))
+    for f, m, b, s in zip(magnetometer.field_factors(R(0), meas, b_ref, sig, huber_k), meas, b_ref, sig):
+        ref = gtsam.MagFactor1(R(0), m * 1e9, float(np.linalg.norm(b)) * 1e9, gtsam.Unit3(b / np.linalg.norm(b)),
+                               np.zeros(3), magnetometer.noise_model(float(s), huber_k))
+        np.testing.assert_allclose(f.whitenedError(vals), ref.whitenedError(vals), rtol=1e-12, atol=1e-12)
+        assert f.error(vals) == pytest.approx(ref.error(vals), rel=1e-12)
+    # a fixed site (one direction for every sample) builds the same factors
+    same = magnetometer.field_factors(R(0), meas, np.tile(b_ref[0], (4, 1)), sig, huber_k)
+    for f, m, s in zip(same, meas, sig):
+        ref = magnetometer.field_factors(R(0), m[None], b_ref[:1], s, huber_k)[0]
+        assert f.error(vals) == pytest.approx(ref.error(vals), rel=1e-12)
