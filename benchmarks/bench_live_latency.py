@@ -222,7 +222,8 @@ def main(argv=None) -> int:
     from common import machine
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--serial-s", type=float, default=600.0, help="serial stream, simulated s (default 600)")
-    ap.add_argument("--serial-speed", default="max", help="replay speed of the serial stream: max or a factor (1: real time)")
+    ap.add_argument("--serial-speed", default="max",
+                    help="replay speed of the serial stream: max or a factor (1: real time)")
     ap.add_argument("--orbit-s", type=float, default=3600.0, help="orbit stream, simulated s (default 3600; 0: skip)")
     ap.add_argument("--profile", action="store_true", help="cProfile of the updates (top functions by own time)")
     args = ap.parse_args(argv)

@@ -281,6 +281,14 @@ def _cached_grid(key, g_lo: int, n_grid: int, step_ns: int, evaluate) -> np.ndar
     return b_grid
 
 
+def clear_caches() -> None:
+    """Forget every cached field (the orbit / track grids and the fixed sites'): the next request
+    evaluates IGRF again (e.g. to time it)."""
+    with _grid_lock:
+        _grid_cache.clear()
+    _point_ned_nT.cache_clear()
+
+
 def _position_key(meas: Measurements, frame: str):
     """What the reference field along ``meas`` depends on besides time: the position source and frame."""
     src = position_source(meas)

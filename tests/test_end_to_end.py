@@ -73,6 +73,8 @@ def test_phases_are_exclusive_and_add_up():
 
 
 def test_run_profile_names_the_phases_and_adds_up(short_log, tmp_path, capsys):
+    from fusion import field
+    field.clear_caches()        # an earlier test's run of the same log left its field cached: evaluate it here
     timing.enable()
     try:
         timing.reset()
