@@ -18,7 +18,7 @@ from fusion.calibrate import (apply_mag_calibration, calibration_from_dict, fit_
                               load_mag_calibration, real_sensor_noise)
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators import EstimatorConfig, get_estimator
-from fusion.estimators.graph import build_problem, with_declination
+from fusion.estimators.problem import build_problem, with_declination
 from fusion import api
 from fusion.cli import build_parser
 from fusion.cli.imports import add_parsers

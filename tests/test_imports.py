@@ -234,9 +234,9 @@ NO_GTSAM = ("fusion.attitude", "fusion.constants", "fusion.sensors", "fusion.est
             "fusion.estimators.mekf_config", "fusion.estimators.mekf_kernels", "fusion.estimators.mekf_numpy",
             "fusion.estimators.mekf", "fusion.estimators.mekf_bank", "fusion.estimators.thesis_kf")
 NO_GTSAM_PENDING = {     # module -> what still pulls gtsam in (the failure message prints the chain)
-    "fusion.estimators.mekf": "graph.build_problem; factors.gravity's window and gate helpers",
-    "fusion.estimators.mekf_bank": "graph.align (the TRIAD start with gravity)",
-    "fusion.estimators.thesis_kf": "graph.build_problem",
+    "fusion.estimators.mekf": "problem.build_problem; factors.gravity's window and gate helpers",
+    "fusion.estimators.mekf_bank": "alignment.align (the TRIAD start with gravity)",
+    "fusion.estimators.thesis_kf": "problem.build_problem",
 }
 
 

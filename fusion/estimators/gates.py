@@ -10,7 +10,7 @@ Dividing by the reference magnitude takes out the field's own change along an or
 comparing with a centre ``rho_c`` instead of 1 keeps a global scale error (an uncalibrated or normalised
 magnetometer, warned about separately by ``graph.magnitude_warnings``) from gating every sample.
 
-- Offline (``graph.build_problem``, every batch / incremental estimator on a whole log): ``rho_c`` is
+- Offline (``problem.build_problem``, every batch / incremental estimator on a whole log): ``rho_c`` is
   the median ratio of the whole log (``whole_log_gate``): it sees everything, so a disturbance that
   covers less than half of the log cannot move it.
 - Streaming (``fusion live``): ``CausalMagnitudeGate``, ``rho_c`` the running median of the ratios of

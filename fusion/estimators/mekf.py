@@ -89,7 +89,7 @@ graph's ``mag_model='heading'`` and ``hard_iron`` options are not modelled here 
 Start without truth:
 
 - gravity present (accelerometer, 'ned'/'enu', at rest): TRIAD on gravity and the field, the graph's
-  alignment (``fusion.estimators.graph.align``), one filter;
+  alignment (``fusion.estimators.alignment.align``), one filter;
 - otherwise one field vector fixes two axes only: the rotation about the field is unknown. A bank of
   ``n_hypotheses`` filters starts from the smallest rotation aligning the first field sample, turned
   by 0, 90, 180, 270 deg about the reference field (each with ``weak_axis_sigma_rad`` about the field and
@@ -126,7 +126,7 @@ from fusion import frames
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
-from fusion.estimators.graph import build_problem
+from fusion.estimators.problem import build_problem
 from fusion.estimators.jit import HAVE_NUMBA
 from fusion.estimators.mekf_bank import (best_hypothesis, decide_bank, gap_restart_epochs, hypothesis_spread,
                                          initial_bank, replay, restart_after_gap)
@@ -218,7 +218,7 @@ def estimate_mekf(meas: Measurements, config: EstimatorConfig, progress: Progres
 
 def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None,
              options: MEKFConfig = MEKFConfig()) -> Estimate:
-    """The filter on a prepared ``fusion.estimators.graph.Problem`` (what the benchmark times)."""
+    """The filter on a prepared ``fusion.estimators.problem.Problem`` (what the benchmark times)."""
     t_start = time.perf_counter()
     bank = initial_bank(prob, meas, config, options)
     run = run_compiled if (HAVE_NUMBA and options.use_numba) else run_numpy

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from fusion import frames
 from fusion.attitude import align_single_vector
 from fusion.estimators.base import EstimatorConfig
-from fusion.estimators.graph import align
+from fusion.estimators.alignment import align
 from fusion.estimators.mekf_config import MEKFConfig
 from fusion.estimators.mekf_kernels import integrate_attitude
 from fusion.estimators.mekf_numpy import quat_mult
@@ -97,7 +97,7 @@ def restart_after_gap(bank: Bank, prob, meas, config: EstimatorConfig, options: 
     dt_s = (int(mag_t[m]) - int(mag_t[m - 1])) * 1e-9
     Pb = bank.P[best, 3:, 3:] + rw2 * dt_s * np.eye(3)
     # the keyframe at or before epoch m: the one on the first gyro sample after the gap (build_problem puts
-    # keyframes on both sides of a gap), where graph.align's TRIAD reads the accelerometer
+    # keyframes on both sides of a gap), where alignment.align's TRIAD reads the accelerometer
     start_kf = max(int(np.searchsorted(prob.kf_t_ns, mag_t[m], side="right")) - 1, 0)
     new = initial_bank(prob, meas, config, options, m_start=m, start_kf=start_kf, b0=bank.b[best],
                         Pb=0.5 * (Pb + Pb.T))

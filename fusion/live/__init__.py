@@ -24,12 +24,12 @@ Estimator updates
 -----------------
 The graph is the one of ``fusion.estimators.graph`` (keyframes every ``--keyframe-dt`` on gyro
 sample times; magnetometer samples attach to the END keyframe of their interval) and the loop is
-``fusion.estimators.isam2.IncrementalGraph`` fed by ``StreamProblem``, a ``graph.Problem`` that grows
+``fusion.estimators.isam2.IncrementalGraph`` fed by ``StreamProblem``, a ``problem.Problem`` that grows
 at the front and forgets rows no future interval needs. The update for keyframe k+1 runs as soon as
 the gyro sample that closes interval k arrives, i.e. with every magnetometer epoch of (t_k, t_k+1]
-already in. Initial alignment: the stream is buffered until ``graph.align`` has all it would read
+already in. Initial alignment: the stream is buffered until ``alignment.align`` has all it would read
 from the full log (the reference field swept ``align_min_sweep_deg`` or ``align_window_s`` passed;
-~100 s on the default orbit); then ``graph.build_problem`` runs on the buffer (so the alignment, the
+~100 s on the default orbit); then ``problem.build_problem`` runs on the buffer (so the alignment, the
 gravity gate's |g|, the counters and any other Problem field are the batch code's own), the buffered
 keyframes are processed at once ("catch-up") and the estimator runs live. So a ``--speed max`` replay gives the same estimates as
 ``fusion run --estimator fixed-lag`` on the same log with the same settings (tests/test_live.py).
@@ -65,7 +65,7 @@ schedule is never re-anchored: when processing falls behind, the dashboard says 
 - the updates (and messages) of the post-alignment catch-up, until the backlog is gone, are counted
   apart: their data waited for the alignment.
 
-Dropped messages are those the estimator cannot use, as ``graph.build_problem`` drops them (gyro or
+Dropped messages are those the estimator cannot use, as ``problem.build_problem`` drops them (gyro or
 magnetometer rows with NaN, magnetometer samples outside the gyro span) plus out-of-order or repeated
 stamps and the reader's duplicates.
 

@@ -98,7 +98,7 @@ class LiveEstimator:
                 and len(mag_t_ns):
             # no gyro in this delivery: rows later than a gap's length after the last gyro sample may lie in
             # a gap (known when the gyro resumes): held back, never attached across it
-            from fusion.estimators.graph import gyro_gap_threshold_s
+            from fusion.estimators.problem import gyro_gap_threshold_s
             thr_ns = gyro_gap_threshold_s(self.config, self._gyro_period_ns * 1e-9) * 1e9
             late = mag_t_ns > self._last_gyro_raw_ns + thr_ns
             if late.any():
@@ -132,7 +132,7 @@ class LiveEstimator:
 
     def _gap_index(self, g: np.ndarray) -> Optional[int]:
         """Index of the first gyro stamp of the delivery that follows a gap (None without one)."""
-        from fusion.estimators.graph import gyro_gap_threshold_s
+        from fusion.estimators.problem import gyro_gap_threshold_s
         if not len(g):
             return None
         if self._gyro_period_ns is None:
@@ -209,7 +209,7 @@ class LiveEstimator:
 
     # -- internals -------------------------------------------------------------------------------
     def _alignment_ready(self) -> bool:
-        """True once the buffer holds everything ``graph.align`` reads from the full log (its selection
+        """True once the buffer holds everything ``alignment.align`` reads from the full log (its selection
         logic, replayed on the buffer)."""
         p, cfg = self.prob, self.config
         n_g = p.gyro_t_ns.end
@@ -219,7 +219,7 @@ class LiveEstimator:
         self._checked_at = (n_g, n_m)
         g_t = p.gyro_t_ns.array()
         if p.accel is not None and cfg.frame in ("ned", "enu"):
-            from fusion.estimators.graph import align_accel_end, align_specific_force
+            from fusion.estimators.alignment import align_accel_end, align_specific_force
             i1 = align_accel_end(g_t, 0, complete=False)
             if i1 is None:
                 return False
@@ -249,7 +249,8 @@ class LiveEstimator:
     def _start(self) -> Update:
         import gtsam
 
-        from fusion.estimators.graph import GraphBuilder, align, isam2_params
+        from fusion.estimators.alignment import align
+        from fusion.estimators.graph import GraphBuilder, isam2_params
         from fusion.estimators.isam2 import IncrementalGraph
         t_start = time.perf_counter()
         cfg = self.config

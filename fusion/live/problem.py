@@ -1,4 +1,4 @@
-"""The streaming problem: a ``graph.Problem`` that grows at the front and forgets rows no future interval needs."""
+"""The streaming problem: a ``problem.Problem`` that grows at the front and forgets rows no future interval needs."""
 from __future__ import annotations
 
 from typing import Optional
@@ -78,9 +78,9 @@ def _increasing_mask(t_ns: np.ndarray, last_ns: Optional[int]) -> np.ndarray:
 
 
 class StreamProblem:
-    """``fusion.estimators.graph.Problem`` for a stream: rows arrive at the front, old ones are forgotten.
+    """``fusion.estimators.problem.Problem`` for a stream: rows arrive at the front, old ones are forgotten.
 
-    Same rows as ``graph.build_problem`` gives for the data received so far: gyro rows with NaN dropped
+    Same rows as ``problem.build_problem`` gives for the data received so far: gyro rows with NaN dropped
     and stamps moved back by ``gyro_delay_s``; keyframes every ``step`` gyro samples from the first
     (``step`` is fixed at the alignment, from the median gyro period of the buffer); magnetometer samples
     with NaN or stamped before the first keyframe dropped; ``mag_slices[j]`` = index of the first sample
@@ -249,10 +249,10 @@ class StreamProblem:
         return int(np.searchsorted(self.mag_t_ns.array(), self.gyro_t_ns[self.gyro_t_ns.end - 1], side="right"))
 
     def snapshot(self, position):
-        """The buffer (nothing forgotten yet) through ``graph.build_problem``: the batch Problem of the
-        data so far (what ``graph.align`` reads) and its Measurements. ``position`` supplies the site,
+        """The buffer (nothing forgotten yet) through ``problem.build_problem``: the batch Problem of the
+        data so far (what ``alignment.align`` reads) and its Measurements. ``position`` supplies the site,
         orbit or GNSS track of the reference field."""
-        from fusion.estimators.graph import build_problem
+        from fusion.estimators.problem import build_problem
         from fusion.types import Measurements
         if self.gyro_t_ns.base != 0 or self.mag_t_ns.base != 0:
             raise EstimationError("live: the alignment snapshot needs the whole buffer, rows were forgotten")

@@ -321,9 +321,9 @@ class OrbitStream:
 
 def _with_reference(blocks: Iterator[Block], position, config) -> Iterator[Block]:
     """Attach the IGRF reference at each block's magnetometer epochs (ahead of delivery), with
-    ``config.declination_deg`` applied as ``graph.build_problem`` does (sample by sample)."""
+    ``config.declination_deg`` applied as ``problem.build_problem`` does (sample by sample)."""
     from fusion import field
-    from fusion.estimators import graph
+    from fusion.estimators.problem import with_declination
     declination = getattr(config, "declination_deg", None)
     for blk in blocks:
         if config.ref_field_T is None and blk.b_ref_T is not None:   # the source knows it (fusion.live.serial)
@@ -336,7 +336,7 @@ def _with_reference(blocks: Iterator[Block], position, config) -> Iterator[Block
         else:
             b_ref = field.reference_field_T(position, config.frame, blk.mag_t_ns)
         if declination is not None and len(b_ref):
-            b_ref = graph.with_declination(b_ref, config.frame, declination)
+            b_ref = with_declination(b_ref, config.frame, declination)
         blk.b_ref_T = b_ref
         yield blk
 
