@@ -67,7 +67,12 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
     config = setup.config
     from fusion.estimators.base import with_heading_reference_sigma
     with timing.phase("estimate"):
-        est = with_heading_reference_sigma(fn(meas, config, progress=progress), config)
+        est = fn(meas, config, progress=progress)
+    with timing.phase("second start"):
+        # the alignment's zero-bias assumption checked against an attitude-free bias (fusion.second_start)
+        from fusion.second_start import second_start
+        est, config, _ = second_start(meas, config, est, fn, progress=progress)
+    est = with_heading_reference_sigma(est, config)
     with timing.phase("metrics"):
         s = summary(est, meas, config)
     s["model"] = setup.model_json()

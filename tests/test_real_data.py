@@ -77,6 +77,23 @@ def broad_rmse_deg(trial, q_wxyz: np.ndarray) -> float:
     return float(np.degrees(np.sqrt(np.mean(e**2))))
 
 
+def broad_rmse_at_stamps_deg(trial, t_ns: np.ndarray, q_wxyz: np.ndarray) -> float:
+    """BROAD's metric for estimates stamped between the IMU samples (ours: the gyro stamps less the modelled
+    delay): the truth slerped to each estimate's own stamp, counted where both neighbouring samples are
+    tracked and in movement (rounding to a sample index would be off by half a sample: 0.2-0.4 deg at 2 rad/s)."""
+    t_s = np.asarray(trial.meas.gyro_t_ns, dtype=np.int64)
+    t = np.asarray(t_ns, dtype=np.int64)
+    i = np.clip(np.searchsorted(t_s, t, side="right") - 1, 0, len(t_s) - 2)
+    a = (t - t_s[i]) / (t_s[i + 1] - t_s[i])
+    ok = (a >= 0) & (a <= 1) & trial.movement[i] & trial.movement[i + 1] & trial.truth_valid[i] \
+        & trial.truth_valid[i + 1] & np.all(np.isfinite(q_wxyz), axis=1)
+    R0 = frames.quat_wxyz_to_rotation(trial.q_truth_wxyz[i[ok]])
+    R1 = frames.quat_wxyz_to_rotation(trial.q_truth_wxyz[i[ok] + 1])
+    R_true = R0 * Rotation.from_rotvec((R0.inv() * R1).as_rotvec() * a[ok][:, None])
+    e = (frames.quat_wxyz_to_rotation(q_wxyz[ok]) * R_true.inv()).magnitude()
+    return float(np.degrees(np.sqrt(np.mean(e**2))))
+
+
 def tilt_heading_deg(est, ref_t_ns, ref_q_wxyz, frame="ned"):
     """fusion.metrics.tilt_heading_deg's tilt and heading differences (what `fusion compare` reports)."""
     from fusion.metrics import tilt_heading_deg as th
@@ -155,10 +172,10 @@ def test_readme_broad_headline(tr):
     trial = read_broad(BROAD[tr])
     run = estimate(trial.meas, "isam2", frame="enu", declination_deg=0.0, check=False)
     # an attitude at every gyro sample, stamped at the time the sample stands for (the stamp minus the
-    # gyro's delay): scored against the truth of that sample, as benchmarks/bench_peers.py does
+    # gyro's delay): scored against the truth at that stamp, as benchmarks/bench_peers.py does
     delay_ns = int(round(run.setup.config.gyro_delay_s * 1e9))
     assert np.array_equal(run.dense.t_ns, trial.meas.gyro_t_ns - delay_ns)
-    rmse = broad_rmse_deg(trial, run.dense.q_ref_body_wxyz)
+    rmse = broad_rmse_at_stamps_deg(trial, run.dense.t_ns, run.dense.q_ref_body_wxyz)
     print(f"\nBROAD {tr} isam2 defaults: RMSE {rmse:.3f} deg (README {claim_deg:.2f})")
     assert rmse < claim_deg + 0.005, f"BROAD {tr}: RMSE {rmse:.3f} deg, README claims {claim_deg:.2f}"
 

@@ -92,11 +92,13 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
     if len(enough):
         sel = sel[: enough[0] + 1]
     sweep = frames.cone_angle_deg(prob.b_ref_T[sel])
-    # carry body vectors to keyframe start_kf with the gyro (bias unknown: zero)
+    # carry body vectors to keyframe start_kf with the gyro (bias unknown: zero; fusion.second_start's
+    # attitude-free estimate when it sets config.align_bias_rad_s)
+    carry_bias = np.zeros(3) if cfg.align_bias_rad_s is None else np.asarray(cfg.align_bias_rad_s, dtype=float)
     i_end = np.searchsorted(prob.gyro_t_ns, prob.mag_t_ns[sel[-1]], side="right")
     i_end = min(max(i_end, i0 + 2), len(prob.gyro_t_ns) - 1)
     dR = gyro.partial_rotations(prob.omega[i0:i_end], prob.gyro_t_ns[i0:i_end], int(prob.gyro_t_ns[i_end]),
-                                np.maximum(prob.mag_t_ns[sel], prob.gyro_t_ns[i0]), np.zeros(3))
+                                np.maximum(prob.mag_t_ns[sel], prob.gyro_t_ns[i0]), carry_bias)
     b0 = np.einsum("nij,nj->ni", dR, prob.b_body_T[sel])
     window_s = (prob.mag_t_ns[sel[-1]] - prob.mag_t_ns[sel[0]]) * 1e-9
     if sweep < 3.0:

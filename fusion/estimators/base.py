@@ -32,6 +32,8 @@ class EstimatorConfig:
     lag_s: float = 10.0                                           # fixed-lag window (10 s: p50 0.35 ms, p99 0.54 ms)
     align_window_s: float = 300.0                                 # initial alignment window (max)
     align_min_sweep_deg: float = 20.0                             # stop growing the window at this sweep
+    align_bias_rad_s: Optional[tuple] = None                      # bias the alignment carries its window with
+                                                                  # (None: zero; fusion.api's second start)
     attitude_prior_sigma_rad: float = 30.0 * DEG2RAD              # prior about well-determined axes
     weak_axis_prior_sigma_rad: float = math.pi                    # prior about an unobservable axis
     mag_model: str = "field"                                      # field (3-D MagFactor1) | heading (thesis compass, ned) |

@@ -58,6 +58,8 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
     builder = GraphBuilder(prob, config)
     graph = prior_graph(prob, builder, al)
     values = initial_values(al, config) if init is None else gtsam.Values(init)
+    if init is None and bias_hat is not None:
+        values.update(B(0), np.asarray(bias_hat[0], dtype=float))
     Rk = gtsam.Rot3(al.R_ref_body0)
     K = prob.n_keyframes
     for k in range(K - 1):
@@ -67,7 +69,7 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
             reset = builder.reset_rotation(k)
             Rk = reset if reset is not None else Rk.compose(dR)
             values.insert(R(k + 1), Rk)
-            values.insert(B(k + 1), np.zeros(3))
+            values.insert(B(k + 1), np.zeros(3) if bias_hat is None else bias_hat[k + 1])
         if progress is not None and k % 200 == 0:
             progress(k + 1, 2 * K)
     return graph, values
@@ -91,6 +93,9 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
         # every interval re-built about the solved bias until that point stops moving (bias_point.py;
         # built once about zero, a 0.25 deg/s turn-on bias left the batch 0.22 deg RMS off iSAM2)
         bias_hat, init, iters = None, None, 0
+        if config.align_bias_rad_s is not None:
+            # a second start (fusion.second_start): the first pass dead-reckons with the attitude-free bias
+            bias_hat = np.tile(np.asarray(config.align_bias_rad_s, dtype=float), (K, 1))
         for passes in range(1, MAX_BIAS_PASSES + 1):
             prob.counts = dict(counts0)
             t0 = time.perf_counter()

@@ -275,16 +275,16 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
 def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, from_data: bool):
     """(ModelNumber row, sigma rad or None to keep the default) of the gravity factors in motion: estimated
     from the log (noise_id.gravity_direction_sigma) for a sensor we do not know, never below the default."""
-    from factors import gravity
-    from fusion.estimators import graph
+    from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
+    from fusion.estimators import problem
     default = ModelNumber("gravity_sigma", math.degrees(base.gravity_sigma_rad), "deg",
                           f"default: a gated {base.gravity_gate_m_s2:g} m/s^2 horizontal acceleration over g")
     if not from_data:
         return default, None
     ok = np.all(np.isfinite(meas.omega_body_rad_s), axis=1)
     est = noise_id.gravity_direction_sigma(meas.gyro_t_ns[ok], meas.omega_body_rad_s[ok], meas.accel_body_m_s2[ok],
-                                           kf_dt_s, graph.local_gravity_m_s2(meas), base.gravity_max_rate_rad_s,
-                                           gravity.REST_SPREAD_M_S2, gravity.REST_RATE_RAD_S)
+                                           kf_dt_s, problem.local_gravity_m_s2(meas), base.gravity_max_rate_rad_s,
+                                           REST_SPREAD_M_S2, REST_RATE_RAD_S)
     if est is None:
         return dataclasses.replace(default, source=default.source + f" (fewer than {noise_id.GRAVITY_MIN_WINDOWS} "
                                    "windows in motion to estimate it)"), None

@@ -1,0 +1,82 @@
+"""The gyro bias before the attitude is known: the angle between the field at two times is the same in
+every frame (attitude-independent bias estimation).
+
+Why: the alignment carries the body-frame field samples of its window to the first keyframe with the
+gyro. With the bias taken as zero, a turn-on bias of a few tenths of a deg/s smears a 100 s orbit window
+by tens of degrees; a tumbling unfiltered MEMS gyro in orbit (0.27 deg/s on its spin axis) was aligned
+157 deg wrong that way, and every estimator converged from there to a solution 173 deg off. Nothing in
+gtsam or the peers estimates this (VQF's bias estimation needs the attitude; its rest bias needs rest),
+so it is written here, in numpy (no gtsam: the MEKF's alignment uses it too).
+
+For magnetometer samples i < j, with Q(t) the gyro-integrated rotation (body at t -> body at the first
+sample) for a bias b, u = Q(t) b_body is the field in one body frame, and
+
+    e_ij(b) = u_i . u_j - b_ref_i . b_ref_j = 0
+
+for the true bias whatever the attitude (R(t_j) = R(t_0) Q(t_j) for every t). Gauss-Newton on b over pairs
+at lags of 1, 3, 10 and 30 s (short lags first: there the cost is convex for a bias of a few deg/s; the
+long ones give the precision), Huber-weighted, with the turn-on prior N(0, sigma_prior^2) so that a motion
+that does not excite the bias leaves it at zero. d e_ij / d b = (u_i x u_j) . (S_j - S_i), S(t) = int Q dt.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from factors.gyro import partial_rotations
+
+LAGS_S = (1.0, 3.0, 10.0, 30.0)
+ITERATIONS_PER_LAG = 3
+HUBER_K = 3.0                  # residuals beyond 3 robust sigmas are down-weighted (disturbances, gaps)
+
+
+def attitude_free_bias(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, end_t_ns: int, mag_t_ns: np.ndarray,
+                       b_body_T: np.ndarray, b_ref_T: np.ndarray, prior_sigma_rad_s: float,
+                       mag_sigma_T: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bias (rad/s, body) and its covariance from the window's gyro and magnetometer samples.
+
+    ``mag_t_ns`` must lie inside [gyro_t_ns[0], end_t_ns]. Returns (0, prior) when fewer than two
+    magnetometer samples or no lag fits the window.
+    """
+    bias = np.zeros(3)
+    prior_info = np.eye(3) / prior_sigma_rad_s**2
+    cov = np.linalg.inv(prior_info)
+    m = len(mag_t_ns)
+    if m < 2:
+        return bias, cov
+    t_s = (mag_t_ns - mag_t_ns[0]) * 1e-9
+    period_s = float(np.median(np.diff(t_s))) if m > 1 else 0.0
+    if not period_s > 0:
+        return bias, cov
+    b_mag = float(np.median(np.linalg.norm(b_body_T, axis=1)))
+    sigma_e = np.sqrt(2.0) * b_mag * mag_sigma_T        # one dot product's noise (two samples' noise)
+    c = None
+    for lag_s in LAGS_S:
+        lag = int(round(lag_s / period_s))
+        if lag < 1 or lag >= m:
+            break
+        for _ in range(ITERATIONS_PER_LAG):
+            Q = partial_rotations(omega_body_rad_s, gyro_t_ns, end_t_ns, mag_t_ns, bias)
+            u = np.einsum("nij,nj->ni", Q, b_body_T)
+            dt = np.diff(t_s)
+            S = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * (Q[1:] + Q[:-1]) * dt[:, None, None], axis=0)])
+            rows, res = [], []
+            for L in sorted({max(1, int(round(l / period_s))) for l in LAGS_S if l <= lag_s}):
+                i = np.arange(m - L)
+                j = i + L
+                if c is None or L not in c:
+                    c = c or {}
+                    c[L] = np.einsum("ij,ij->i", b_ref_T[i], b_ref_T[j])
+                res.append(np.einsum("ij,ij->i", u[i], u[j]) - c[L])
+                rows.append(np.einsum("ij,ijk->ik", np.cross(u[i], u[j]), S[j] - S[i]))
+            J = np.concatenate(rows) / sigma_e
+            e = np.concatenate(res) / sigma_e
+            scale = max(1.0, 1.4826 * float(np.median(np.abs(e))))   # model error beyond the noise
+            w = 1.0 / np.maximum(1.0, np.abs(e) / (HUBER_K * scale)) / scale**2
+            A = (J * w[:, None]).T @ J + prior_info
+            g = (J * w[:, None]).T @ e + prior_info @ bias
+            step = np.linalg.solve(A, g)
+            bias = bias - step
+            cov = np.linalg.inv(A)
+            if np.linalg.norm(step) < 1e-3 * np.sqrt(np.trace(cov)):
+                break
+    return bias, cov
