@@ -215,25 +215,30 @@ def test_causal_magnitude_gate_warm_up_reopening_and_memory():
     assert CausalMagnitudeGate(0.0).keep(np.arange(3), ref.repeat(3, 0) * 9, ref.repeat(3, 0)).all()   # off
 
 
-def test_orbit_stream_is_the_simulated_orbit_in_continuous_blocks():
+def test_orbit_stream_is_the_simulated_orbit_bit_for_bit():
+    # the stream iterates the generator simulate('orbit') is made of (fusion.simulate.orbit), so two
+    # 30 s blocks are the simulated minute sample for sample (simulate covers [0, 60] inclusive, the
+    # blocks [0, 60)), although simulate joins 60 s blocks: nothing restarts at a block boundary
     stream = live.OrbitStream(seed=3, block_s=30.0)
     blocks = stream.blocks()
     b0, b1 = next(blocks), next(blocks)
     ref = simulate("orbit", duration_s=60.0, seed=3)
-    # stamps on the simulator's grid, blocks back to back
-    np.testing.assert_array_equal(np.concatenate([b0.gyro_t_ns, b1.gyro_t_ns]), ref.gyro_t_ns[:-1])
-    np.testing.assert_array_equal(np.concatenate([b0.mag_t_ns, b1.mag_t_ns]), ref.mag_t_ns[:-1])
-    # same initial conditions, turn-on bias and noise draws: the gyro agrees to within one count
-    lsb = get_gyro_profile("mpu6050").lsb_rad_s
-    omega = np.concatenate([b0.omega_body_rad_s, b1.omega_body_rad_s])
-    assert np.abs(omega - ref.omega_body_rad_s[:-1]).max() <= lsb * 1.001
-    # the block boundary is continuous: truth at the end of block 0 = truth at the start of block 1
-    assert b0.truth_t_ns[-1] == b1.truth_t_ns[0]
-    d = (quat_wxyz_to_rotation(b0.truth_q_ref_body_wxyz[-1]) * quat_wxyz_to_rotation(b1.truth_q_ref_body_wxyz[0]).inv())
-    assert d.magnitude() < 1e-12
-    q_ref = quat_wxyz_to_rotation(ref.truth.q_ref_body_wxyz[:-1])
-    q_blk = quat_wxyz_to_rotation(np.concatenate([b0.truth_q_ref_body_wxyz[:-1], b1.truth_q_ref_body_wxyz[:-1]]))
-    assert (q_blk * q_ref.inv()).magnitude().max() < 1e-8      # rad: block-wise integration vs one run
+
+    def cat(name, drop_end=False):
+        return np.concatenate([getattr(b, name)[:-1] if drop_end else getattr(b, name) for b in (b0, b1)])
+
+    np.testing.assert_array_equal(cat("gyro_t_ns"), ref.gyro_t_ns[:-1])
+    np.testing.assert_array_equal(cat("omega_body_rad_s"), ref.omega_body_rad_s[:-1])
+    np.testing.assert_array_equal(cat("mag_t_ns"), ref.mag_t_ns[:-1])
+    np.testing.assert_array_equal(cat("b_body_T"), ref.b_body_T[:-1])
+    # truth at the magnetometer epochs, plus one sample at each block's end (dropped here)
+    np.testing.assert_array_equal(cat("truth_t_ns", True), ref.truth.attitude_t_ns[:-1])
+    np.testing.assert_array_equal(cat("truth_q_ref_body_wxyz", True), ref.truth.q_ref_body_wxyz[:-1])
+    np.testing.assert_array_equal(cat("truth_bias_body_rad_s", True), ref.truth.gyro_bias_body_rad_s[:-1])
+    # the extra sample at block 0's end is block 1's first truth sample, the same numbers
+    assert b0.truth_t_ns[-1] == b1.truth_t_ns[0] == b0.t_end_ns == b1.t_start_ns
+    np.testing.assert_array_equal(b0.truth_q_ref_body_wxyz[-1], b1.truth_q_ref_body_wxyz[0])
+    np.testing.assert_array_equal(b0.truth_bias_body_rad_s[-1], b1.truth_bias_body_rad_s[0])
 
 
 def test_foxglove_client_sees_the_fused_file_topics_and_the_layout_resolves_on_them():

@@ -9,7 +9,7 @@ from scipy import signal
 from scipy.spatial.transform import Rotation
 
 from fusion import field, frames
-from fusion.errors import ConfigError
+from fusion.errors import ConfigError, FusionError
 from fusion.sensors import GYRO_PROFILES, MAG_PROFILES, get_gyro_profile, get_mag_profile
 from fusion.simulate import DEFAULT_START_T_NS, SCENARIOS, scenario_metadata, simulate
 from fusion.constants import normal_gravity_m_s2
@@ -214,6 +214,60 @@ def test_same_seed_bit_identical_and_different_seed_differs():
     d = simulate("orbit", duration_s=90.0, seed=11)
     assert d.truth.q_ref_body_wxyz[0].tobytes() == a.truth.q_ref_body_wxyz[0].tobytes()
     assert d.truth.gyro_bias_body_rad_s[0].tobytes() == a.truth.gyro_bias_body_rad_s[0].tobytes()
+
+
+def test_orbit_is_one_generator_whatever_the_block_length():
+    # simulate('orbit') joins the 60 s blocks of fusion.simulate.orbit.orbit_blocks; cut at 7.3 s instead
+    # (an odd length: integrator steps, gyro low-pass, bias walk and knots all straddle the cuts) the
+    # measurements, the truth attitude and the truth bias are the same bits: every state is carried.
+    # The truth field is compared to 1e-15 relative: IGRF (ppigrf) evaluated on a different number of
+    # epochs at once rounds its matrix products differently (seen: 1e-20 T in 5e-5 T); it enters the
+    # magnetometer before quantisation to 0.92 uT counts, so b_body_T still matches bit for bit here.
+    from fusion.simulate.orbit import orbit_blocks
+    ref = simulate("orbit", duration_s=100.0, seed=3)
+    blocks = list(orbit_blocks(scn.scenario_config("orbit", duration_s=100.0, seed=3), 7.3))
+    cat = lambda name: np.concatenate([getattr(b, name) for b in blocks])
+    for got, want in (("gyro_t_ns", ref.gyro_t_ns), ("omega_body_rad_s", ref.omega_body_rad_s),
+                      ("mag_t_ns", ref.mag_t_ns), ("b_body_T", ref.b_body_T),
+                      ("truth_q_ref_body_wxyz", ref.truth.q_ref_body_wxyz),
+                      ("truth_omega_body_rad_s", ref.truth.omega_body_rad_s),
+                      ("truth_bias_body_rad_s", ref.truth.gyro_bias_body_rad_s), ("gnss_alt_m", ref.gnss.alt_m)):
+        np.testing.assert_array_equal(cat(got), want, err_msg=got)
+    np.testing.assert_allclose(cat("truth_b_ref_T"), ref.truth.b_ref_T, rtol=0.0, atol=1e-15 * 6e-5)
+    assert ref.notes["integrator_steps"] == blocks[-1].integrator_steps
+
+
+def test_gyro_model_in_pieces_is_gyro_measure_at_once():
+    # the stateful model behind gyro_measure: bias walk, low-pass state and random draws carry over,
+    # so pieces of any length give the one-shot numbers bit for bit (the live stream relies on it)
+    from fusion.simulate.sensor_models import GyroModel, gyro_measure
+    t_ns = DEFAULT_START_T_NS + np.arange(1000, dtype=np.int64) * 10_000_000
+    omega = np.random.default_rng(0).standard_normal((1000, 3)) * 0.05
+    once = gyro_measure(MPU6050, t_ns, omega, np.random.default_rng(9))
+    model = GyroModel(MPU6050, 100.0, np.random.default_rng(9))
+    cuts = [0, 1, 2, 333, 334, 999, 1000]
+    parts = [model.measure(t_ns[a:b], omega[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+    np.testing.assert_array_equal(np.vstack([p.omega_body_rad_s for p in parts]), once.omega_body_rad_s)
+    np.testing.assert_array_equal(np.vstack([p.bias_body_rad_s for p in parts]), once.bias_body_rad_s)
+    with pytest.raises(ConfigError, match="increasing"):
+        model.measure(t_ns[:2], omega[:2])            # stamps before the last one measured
+
+
+def test_rigid_body_stepper_matches_solve_ivp_and_forgets_passed_steps():
+    # the stepper takes solve_ivp's DOP853 steps without an end time: inside the run the same numbers
+    # bit for bit; only solve_ivp's last step, shortened to land on t_end, differs (within rtol 1e-12)
+    w0 = np.array([0.03, -0.05, 0.04])
+    q0 = np.array([0.9, 0.1, -0.3, 0.2])
+    once = dyn.propagate_rigid_body(scn.CUBESAT_3U, q0, w0, 200.0)
+    stepper = dyn.RigidBodyStepper(scn.CUBESAT_3U, q0, w0)
+    t = np.linspace(0.0, 150.0, 301)
+    np.testing.assert_array_equal(stepper.q_ref_body_wxyz(t[:100]), once.q_ref_body_wxyz(t[:100]))
+    stepper.forget_before(t[100])
+    np.testing.assert_array_equal(stepper.omega_body_rad_s(t[100:]), once.omega_body_rad_s(t[100:]))
+    near_end = np.linspace(190.0, 200.0, 11)
+    assert np.abs(stepper.q_ref_body_wxyz(near_end) - once.q_ref_body_wxyz(near_end)).max() < 1e-11
+    with pytest.raises(FusionError, match="before the steps it kept"):
+        stepper.q_ref_body_wxyz([1.0])
 
 
 # ----------------------------------------------------------------------------- lab scenarios

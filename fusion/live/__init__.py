@@ -11,9 +11,11 @@ Sources
   (``logs.stream.LogStream`` through ``StreamReplay``: bounded memory whatever its
   length); the estimator sees it one message at a time.
 - Without one: the simulator's ``orbit`` scenario (``--seed``) runs as a live sensor stream until
-  stopped, produced in blocks of ``BLOCK_S`` = 60 s with the rigid-body state, the gyro bias random
-  walk and the gyro low-pass filter carried from block to block (``OrbitStream``). Memory stays
-  bounded, so it can run for ever; ``--duration S`` stops after S simulated seconds.
+  stopped, in blocks of ``BLOCK_S`` = 60 s (``OrbitStream``): the blocks of
+  ``fusion.simulate.orbit.orbit_blocks``, the generator ``simulate('orbit')`` itself joins, so the
+  stream is the simulated orbit bit for bit (one integration stepped on, the gyro model's bias walk
+  and low-pass state carried). Memory stays bounded, so it can run for ever; ``--duration S`` stops
+  after S simulated seconds.
 
 A source produces blocks one or two ahead of the stream in a background thread; the IGRF reference
 at the block's magnetometer epochs is evaluated there too (ppigrf costs ~25 ms a call whatever the

@@ -3,7 +3,6 @@ orbit stream (``OrbitStream``), the IGRF reference computed ahead and the prefet
 serial port: ``fusion.live.serial``)."""
 from __future__ import annotations
 
-import math
 import queue
 import threading
 from collections import deque
@@ -14,7 +13,6 @@ import numpy as np
 
 from fusion.errors import ConfigError, EstimationError, LogError
 from fusion.live.problem import _increasing_mask
-from fusion.units import DEG2RAD
 
 BLOCK_S = 60.0                   # source block length (stream seconds)
 
@@ -193,130 +191,43 @@ def open_stream(log, *, site=None, imu_topic=None, mag_topic=None):
     return stream, first, parts, stream.probe(first)
 
 
-class _StreamingGyro:
-    """``fusion.simulate.sensor_models.gyro_measure``'s model with its state carried across blocks: the
-    bias random walk, the Butterworth low-pass (started at rest on the first sample) and the
-    quantiser. Same random draws in the same order (bias, then noise children of ``rng``)."""
-
-    def __init__(self, profile, rate_hz: float, rng: np.random.Generator):
-        from scipy import signal
-        self.p = profile
-        self.rng_bias, self.rng_noise = rng.spawn(2)
-        self.bias = profile.turn_on_bias_body_rad_s + profile.turn_on_bias_sigma_rad_s * self.rng_bias.standard_normal(3)
-        self.sigma_white_rad_s = profile.white_noise_sigma_rad_s(rate_hz)
-        self.last_t_ns: Optional[int] = None
-        self.ba = None
-        if profile.lowpass_hz is not None:
-            if not profile.lowpass_hz < 0.45 * rate_hz:
-                raise ConfigError(f"gyro profile {profile.name!r}: low-pass at {profile.lowpass_hz} Hz needs a sample "
-                                  f"rate above {profile.lowpass_hz / 0.45:.3g} Hz, got {rate_hz:.6g} Hz")
-            self.ba = signal.butter(int(profile.lowpass_order), profile.lowpass_hz, btype="low", fs=rate_hz)
-        self.zi = None
-
-    def measure(self, t_ns: np.ndarray, omega_true_body_rad_s: np.ndarray):
-        from scipy import signal
-
-        from fusion.simulate.sensor_models import _digitise
-        p, n = self.p, len(t_ns)
-        if self.last_t_ns is None:
-            dt_s = np.diff(t_ns) * 1e-9
-            steps = self.rng_bias.standard_normal((n - 1, 3)) * (p.bias_rw_rad_s2_sqrt_hz * np.sqrt(dt_s))[:, None]
-            bias = np.vstack([self.bias, self.bias + np.cumsum(steps, axis=0)])
-        else:
-            dt_s = np.diff(np.concatenate([[self.last_t_ns], t_ns])) * 1e-9
-            steps = self.rng_bias.standard_normal((n, 3)) * (p.bias_rw_rad_s2_sqrt_hz * np.sqrt(dt_s))[:, None]
-            bias = self.bias + np.cumsum(steps, axis=0)
-        self.bias, self.last_t_ns = bias[-1].copy(), int(t_ns[-1])
-        raw = omega_true_body_rad_s + bias + self.rng_noise.standard_normal((n, 3)) * self.sigma_white_rad_s
-        if self.ba is not None:
-            b, a = self.ba
-            if self.zi is None:
-                self.zi = signal.lfilter_zi(b, a)[:, None] * raw[0][None, :]
-            raw, self.zi = signal.lfilter(b, a, raw, axis=0, zi=self.zi)
-        meas, _ = _digitise(raw, p.quantize, p.lsb_rad_s, p.bits, p.range_rad_s)
-        return meas, bias
-
-
 class OrbitStream:
-    """The simulator's ``orbit`` scenario as an endless stream, in blocks of ``block_s`` seconds.
-
-    Same initial conditions, turn-on bias and sensor models as ``simulate('orbit', seed=seed)``
-    (``fusion.simulate.scenarios``); the rigid body is integrated block by block from the state at the
-    end of the previous block (Euler's equations with the gravity-gradient torque), and the gyro's bias
-    random walk and low-pass state carry over. Truth at the magnetometer epochs (and at each block's
-    end). Memory: one block at a time.
+    """The simulator's ``orbit`` scenario as an endless stream, in blocks of ``block_s`` seconds: the
+    blocks of ``fusion.simulate.orbit.orbit_blocks`` (the generator ``simulate('orbit', seed=seed)`` is
+    made of), so the stream is the simulated orbit sample for sample. Truth at the magnetometer epochs
+    and at each block's end. Memory: one block at a time.
     """
 
     def __init__(self, seed: int = 0, *, block_s: float = BLOCK_S, gyro_rate_hz: float = 100.0,
                  mag_rate_hz: float = 10.0, gyro_profile="mpu6050", mag_profile="hmc5883l"):
-        from fusion.simulate import dynamics as dyn
-        from fusion.simulate.scenarios import TUMBLE_RATE_RANGE_DEG_S, scenario_config
+        from fusion.simulate.orbit import first_index, grid_ns
+        from fusion.simulate.scenarios import scenario_config
         from fusion.types import Measurements
         if not block_s > 0:
             raise ConfigError(f"block_s: expected > 0 s, got {block_s!r}")
         self.cfg = scenario_config("orbit", duration_s=block_s, seed=seed, gyro_rate_hz=gyro_rate_hz,
                                    mag_rate_hz=mag_rate_hz, gyro_profile=gyro_profile, mag_profile=mag_profile)
         self.block_s = float(block_s)
-        init, rng_gyro, self._rng_mag, _ = (np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(4))
-        self._q0 = dyn.random_quat_wxyz(init)
-        axis = dyn.random_unit_vector(init)
-        self._w0 = axis * init.uniform(*TUMBLE_RATE_RANGE_DEG_S) * DEG2RAD
-        self._gyro = _StreamingGyro(self.cfg.gyro_profile, self.cfg.gyro_rate_hz, rng_gyro)
         self.has_truth = True
         self.description = f"simulated orbit (seed {seed}, {gyro_rate_hz:g} Hz gyro, {mag_rate_hz:g} Hz magnetometer)"
         # what the estimator configuration and the reference field need: rates, profiles, the orbit
-        g_t = self._times(0.0, 2.0, self.cfg.gyro_rate_hz)
-        m_t = self._times(0.0, 2.0, self.cfg.mag_rate_hz)
+        g_t, m_t = (grid_ns(self.cfg.start_t_ns, 0, first_index(2.0, r), r)      # the first 2 s
+                    for r in (self.cfg.gyro_rate_hz, self.cfg.mag_rate_hz))
         self.position = Measurements(gyro_t_ns=g_t, omega_body_rad_s=np.zeros((len(g_t), 3)), mag_t_ns=m_t,
                                      b_body_T=np.full((len(m_t), 3), np.nan), orbit=self.cfg.tle,
                                      source=self.description,
                                      sensor_profile={"gyro": self.cfg.gyro_profile.name,
                                                      "mag": self.cfg.mag_profile.name})
 
-    def _times(self, a_s: float, b_s: float, rate_hz: float) -> np.ndarray:
-        """Sample stamps in [a_s, b_s) on the simulator's grid start + round(k * 1e9 / rate)."""
-        k0 = int(math.ceil(a_s * rate_hz - 1e-9))
-        k1 = int(math.ceil(b_s * rate_hz - 1e-9))
-        k = np.arange(k0, k1, dtype=np.int64)
-        return np.int64(self.cfg.start_t_ns) + np.rint(k * (1e9 / rate_hz)).astype(np.int64)
-
     def blocks(self) -> Iterator[Block]:
-        from fusion import field
-        from fusion.simulate import dynamics as dyn
-        from fusion.simulate.sensor_models import mag_measure
-        from fusion.simulate.scenarios import CUBESAT_3U, ORBIT_KNOT_STEP_S
-        cfg, tle, start = self.cfg, self.cfg.tle, self.cfg.start_t_ns
-        q, w = self._q0, self._w0
-        i = 0
-        while True:
-            a_s, b_s = i * self.block_s, (i + 1) * self.block_s
-            knots_s = np.arange(a_s, b_s + 2.0 * ORBIT_KNOT_STEP_S, ORBIT_KNOT_STEP_S)
-            r_k, v_k = field.orbit_eci(tle, start + np.rint(knots_s * 1e9).astype(np.int64))
-            torque = dyn.GravityGradientTorque(CUBESAT_3U, dyn.HermitePosition(a_s, ORBIT_KNOT_STEP_S, r_k, v_k))
-            traj = dyn.propagate_rigid_body(CUBESAT_3U, q, w, b_s, torque=torque, t_start_s=a_s)
-            gyro_t = self._times(a_s, b_s, cfg.gyro_rate_hz)
-            mag_t = self._times(a_s, b_s, cfg.mag_rate_hz)
-
-            def ts(t_ns):
-                return (t_ns - start) * 1e-9
-
-            omega_meas, bias_true = self._gyro.measure(gyro_t, traj.omega_body_rad_s(ts(gyro_t)))
-            q_mag = traj.q_ref_body_wxyz(ts(mag_t))
-            r_eci_m, _ = field.orbit_eci(tle, mag_t)
-            b_true_ref_T = field.field_eci_T(mag_t, r_eci_m)
-            b_true_body_T = np.einsum("nji,nj->ni", dyn.quat_wxyz_to_matrix(q_mag), b_true_ref_T)
-            b_meas_T, _ = mag_measure(cfg.mag_profile, b_true_body_T, self._rng_mag)
-            t_end_ns = start + int(round(b_s * 1e9))
-            truth_t = np.append(mag_t, np.int64(t_end_ns))
-            q_truth = np.vstack([q_mag, traj.q_ref_body_wxyz(ts(truth_t[-1:]))])
-            tg, tq = (gyro_t - start).astype(float), (truth_t - start).astype(float)
-            bias_truth = np.stack([np.interp(tq, tg, bias_true[:, j]) for j in range(3)], axis=-1)
-            q = traj.q_ref_body_wxyz(np.array([b_s]))[0]
-            w = traj.omega_body_rad_s(np.array([b_s]))[0]
-            yield Block(start + int(round(a_s * 1e9)), t_end_ns, gyro_t, omega_meas, mag_t, b_meas_T,
-                        truth_t_ns=truth_t, truth_q_ref_body_wxyz=q_truth, truth_bias_t_ns=truth_t,
-                        truth_bias_body_rad_s=bias_truth)
-            i += 1
+        from fusion.simulate.orbit import orbit_blocks
+        for ob in orbit_blocks(self.cfg, self.block_s, endless=True):
+            truth_t = np.append(ob.truth_t_ns, np.int64(ob.t_end_ns))
+            yield Block(ob.t_start_ns, ob.t_end_ns, ob.gyro_t_ns, ob.omega_body_rad_s, ob.mag_t_ns, ob.b_body_T,
+                        truth_t_ns=truth_t,
+                        truth_q_ref_body_wxyz=np.vstack([ob.truth_q_ref_body_wxyz, ob.end_q_ref_body_wxyz]),
+                        truth_bias_t_ns=truth_t,
+                        truth_bias_body_rad_s=np.vstack([ob.truth_bias_body_rad_s, ob.end_bias_body_rad_s]))
 
 
 def _with_reference(blocks: Iterator[Block], position, config) -> Iterator[Block]:

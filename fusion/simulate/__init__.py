@@ -1,5 +1,6 @@
 """The simulator: truth trajectories (``dynamics``), the sensor models (``sensor_models``, with the
-profiles of ``fusion.sensors``) and the scenarios that combine them (``scenarios``) into
+profiles of ``fusion.sensors``) and the scenarios that combine them (``scenarios``; the orbit as a
+generator of blocks in ``orbit``, which the live stream also iterates) into
 ``fusion.types.Measurements`` with ``truth`` filled.
 
     from fusion.simulate import simulate

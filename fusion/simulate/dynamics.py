@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional, Protocol
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import DOP853, OdeSolution, solve_ivp
 
 from fusion.constants import MU_EARTH_M3_S2, OMEGA_EARTH_RAD_S
 from fusion.errors import ConfigError, FusionError
@@ -74,6 +74,11 @@ def quat_about_z_wxyz(angle_rad) -> np.ndarray:
     out[..., 0] = np.cos(0.5 * a)
     out[..., 3] = np.sin(0.5 * a)
     return out
+
+
+def rotate_into_body(q_ref_body_wxyz: np.ndarray, v_ref: np.ndarray) -> np.ndarray:
+    """v_body = R_ref_body^T v_ref, row-wise."""
+    return np.einsum("nji,nj->ni", quat_wxyz_to_matrix(q_ref_body_wxyz), v_ref)
 
 
 def random_quat_wxyz(rng: np.random.Generator) -> np.ndarray:
@@ -174,11 +179,14 @@ class HermitePosition:
         k = len(self.r_m)
         u = (t_s - self.t0_s) / self.step_s
         i = min(max(int(math.floor(u)), 0), k - 2)
-        s = u - i
-        s2, s3 = s * s, s * s * s
-        h = self.step_s
-        return ((2.0 * s3 - 3.0 * s2 + 1.0) * self.r_m[i] + (s3 - 2.0 * s2 + s) * h * self.v_m_s[i]
-                + (-2.0 * s3 + 3.0 * s2) * self.r_m[i + 1] + (s3 - s2) * h * self.v_m_s[i + 1])
+        return hermite_point(self.r_m[i], self.v_m_s[i], self.r_m[i + 1], self.v_m_s[i + 1], u - i, self.step_s)
+
+
+def hermite_point(r0, v0, r1, v1, s: float, h: float) -> np.ndarray:
+    """Cubic Hermite between (r0, v0) and (r1, v1) a step ``h`` apart, at the fraction ``s`` of the step."""
+    s2, s3 = s * s, s * s * s
+    return ((2.0 * s3 - 3.0 * s2 + 1.0) * r0 + (s3 - 2.0 * s2 + s) * h * v0
+            + (-2.0 * s3 + 3.0 * s2) * r1 + (s3 - s2) * h * v1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -310,25 +318,8 @@ class RigidBodyTrajectory:
         return self._state(t_s)[:, 4:]
 
 
-def propagate_rigid_body(body: RigidBody, q0_ref_body_wxyz, omega0_body_rad_s, t_end_s: float, *,
-                         torque: Optional[Torque] = None, t_start_s: float = 0.0,
-                         held_before_start: bool = False, rtol: float = 1e-12,
-                         atol: float = 1e-14) -> RigidBodyTrajectory:
-    """Integrate quaternion kinematics + Euler's equations from ``t_start_s`` to ``t_end_s`` (DOP853).
-
-    The state is [q_ref_body_wxyz, omega_body_rad_s]; the quaternion's norm drifts by ~rtol per step
-    and is normalised at evaluation. ``atol`` 1e-14 is absolute on both quaternion (unitless) and rate
-    (rad/s, a tumble is ~1e-1): the relative tolerance governs.
-    """
-    q0 = np.asarray(q0_ref_body_wxyz, dtype=float)
-    if q0.shape != (4,) or not np.isfinite(q0).all() or np.linalg.norm(q0) == 0.0:
-        raise ConfigError(f"q0_ref_body_wxyz: expected a non-zero finite (4,) quaternion, got {q0}")
-    q0 = q0 / np.linalg.norm(q0)
-    w0 = np.asarray(omega0_body_rad_s, dtype=float)
-    if w0.shape != (3,) or not np.isfinite(w0).all():
-        raise ConfigError(f"omega0_body_rad_s: expected a finite (3,) vector, got {w0}")
-    if not t_end_s > t_start_s:
-        raise ConfigError(f"rigid-body propagation: expected t_end_s > t_start_s, got {t_end_s} <= {t_start_s}")
+def _rigid_body_rhs(body: RigidBody, torque: Optional[Torque]):
+    """f(t, y) of the state y = [q_ref_body_wxyz, omega_body_rad_s] (module docstring)."""
     inertia = body.inertia_body_kg_m2
     inertia_inv = body.inertia_inv_body
 
@@ -347,8 +338,93 @@ def propagate_rigid_body(body: RigidBody, q0_ref_body_wxyz, omega0_body_rad_s, t
             tau = tau + torque(t, _rotmat_scalar(qn), w)
         return np.concatenate([dq, inertia_inv @ tau])
 
-    sol = solve_ivp(rhs, (t_start_s, t_end_s), np.concatenate([q0, w0]), method="DOP853",
+    return rhs
+
+
+def _initial_state(q0_ref_body_wxyz, omega0_body_rad_s) -> np.ndarray:
+    q0 = np.asarray(q0_ref_body_wxyz, dtype=float)
+    if q0.shape != (4,) or not np.isfinite(q0).all() or np.linalg.norm(q0) == 0.0:
+        raise ConfigError(f"q0_ref_body_wxyz: expected a non-zero finite (4,) quaternion, got {q0}")
+    q0 = q0 / np.linalg.norm(q0)
+    w0 = np.asarray(omega0_body_rad_s, dtype=float)
+    if w0.shape != (3,) or not np.isfinite(w0).all():
+        raise ConfigError(f"omega0_body_rad_s: expected a finite (3,) vector, got {w0}")
+    return np.concatenate([q0, w0])
+
+
+def propagate_rigid_body(body: RigidBody, q0_ref_body_wxyz, omega0_body_rad_s, t_end_s: float, *,
+                         torque: Optional[Torque] = None, t_start_s: float = 0.0,
+                         held_before_start: bool = False, rtol: float = 1e-12,
+                         atol: float = 1e-14) -> RigidBodyTrajectory:
+    """Integrate quaternion kinematics + Euler's equations from ``t_start_s`` to ``t_end_s`` (DOP853).
+
+    The state is [q_ref_body_wxyz, omega_body_rad_s]; the quaternion's norm drifts by ~rtol per step
+    and is normalised at evaluation. ``atol`` 1e-14 is absolute on both quaternion (unitless) and rate
+    (rad/s, a tumble is ~1e-1): the relative tolerance governs.
+    """
+    y0 = _initial_state(q0_ref_body_wxyz, omega0_body_rad_s)
+    q0 = y0[:4]
+    if not t_end_s > t_start_s:
+        raise ConfigError(f"rigid-body propagation: expected t_end_s > t_start_s, got {t_end_s} <= {t_start_s}")
+    rhs = _rigid_body_rhs(body, torque)
+    sol = solve_ivp(rhs, (t_start_s, t_end_s), y0, method="DOP853",
                     rtol=rtol, atol=atol, dense_output=True)
     if not sol.success:
         raise FusionError(f"rigid-body integration failed: {sol.message}")
     return RigidBodyTrajectory(t_start_s, t_end_s, q0, sol.sol, held_before_start, len(sol.t) - 1)
+
+
+class RigidBodyStepper:
+    """The rigid body of ``propagate_rigid_body`` integrated forward as far as it is asked, with no end
+    time: the same DOP853 steps (same tolerances, same step-size control), each step's dense output
+    kept until ``forget_before`` drops it. A trajectory evaluated in consecutive pieces is bit for bit
+    the trajectory evaluated at once (an interpolant is chosen per time as ``scipy.integrate.OdeSolution``
+    chooses it, the step with t_old < t <= t_new), which is what lets the simulated orbit be produced
+    block by block (``fusion.simulate.orbit``). Against ``propagate_rigid_body`` to a fixed end only
+    the last step differs (solve_ivp shortens it to land on the end).
+    """
+
+    def __init__(self, body: RigidBody, q0_ref_body_wxyz, omega0_body_rad_s, *,
+                 torque: Optional[Torque] = None, t_start_s: float = 0.0, rtol: float = 1e-12,
+                 atol: float = 1e-14):
+        y0 = _initial_state(q0_ref_body_wxyz, omega0_body_rad_s)
+        self._solver = DOP853(_rigid_body_rhs(body, torque), t_start_s, y0, np.inf, rtol=rtol, atol=atol)
+        self._ts = [float(t_start_s)]
+        self._interpolants: list = []
+        self.n_steps = 0
+
+    @property
+    def t_reached_s(self) -> float:
+        return self._ts[-1]
+
+    def _advance_to(self, t_s: float) -> None:
+        while self._ts[-1] < t_s or not self._interpolants:
+            msg = self._solver.step()
+            if self._solver.status == "failed":
+                raise FusionError(f"rigid-body integration failed: {msg}")
+            self._ts.append(float(self._solver.t))
+            self._interpolants.append(self._solver.dense_output())
+            self.n_steps += 1
+
+    def forget_before(self, t_s: float) -> None:
+        """Drop the steps that end before ``t_s`` (no later evaluation may ask for times before it)."""
+        k = int(np.searchsorted(self._ts, t_s, side="left")) - 1      # steps [0, k) end before t_s
+        if k > 0:
+            del self._ts[:k], self._interpolants[:k]
+
+    def _state(self, t_s) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        if not len(t):
+            return np.zeros((0, 7))
+        if t.min() < self._ts[0]:
+            raise FusionError(f"rigid-body stepper: asked for t = {t.min()} s, before the steps it kept "
+                              f"(from {self._ts[0]} s)")
+        self._advance_to(float(t.max()))
+        return np.atleast_2d(OdeSolution(np.array(self._ts), self._interpolants)(t).T)
+
+    def q_ref_body_wxyz(self, t_s):
+        q = self._state(t_s)[:, :4]
+        return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+    def omega_body_rad_s(self, t_s):
+        return self._state(t_s)[:, 4:]

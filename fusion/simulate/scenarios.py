@@ -6,6 +6,9 @@
   axis, from a random attitude, on a 500 km circular 97.4 deg orbit (or ``tle=``); Euler's equations
   with the gravity-gradient torque (``gravity_gradient=False`` for torque-free); IGRF-14 along the
   sgp4 orbit in ``eci``; a 1 Hz GNSS track (geodetic, from the sgp4 position); ``orbit`` = the TLE.
+  Produced in 60 s blocks by ``fusion.simulate.orbit.orbit_blocks`` (the live engine's simulated stream
+  iterates the same generator) with every state carried across blocks, so the result does not depend
+  on the block length.
 - ``lab-static``: the thesis's static drift test: the IMU level and at rest (random heading) at a fixed
   site (default Mexico City), one hour; truth frame ``ned``; field = IGRF NED at the site;
   accelerometer = the reaction to gravity (WGS-84 normal gravity at the site, 9.779 m/s^2 there),
@@ -65,8 +68,10 @@ from fusion.simulate import dynamics as dyn
 from fusion.simulate import building
 from fusion.simulate import handheld as hh
 from fusion.sensors import GyroProfile, MagProfile, get_gyro_profile, get_mag_profile, lowpass_delay_s
-from fusion.simulate.sensor_models import accel_measure, gyro_measure, irregular_times_ns, mag_measure
-from fusion.types import GnssTrack, Measurements, Orbit, Site, Truth
+from fusion.simulate.orbit import CUBESAT_3U, orbit_measurements  # noqa: F401 (CUBESAT_3U: the scenario's body)
+from fusion.simulate.sensor_models import (RandomStreams, accel_measure, gyro_measure, irregular_times_ns, mag_measure,
+                                          random_streams)
+from fusion.types import Measurements, Orbit, Site, Truth
 from fusion.units import DEG2RAD, NS_PER_S
 
 SCENARIOS = ("orbit", "lab-static", "lab-turn", "handheld")
@@ -85,17 +90,8 @@ HANDHELD_MAG_DROP_PROBABILITY = 0.005
 HANDHELD_JITTER_FRACTION = 0.1              # clock jitter std, fraction of a sample period
 MEXICO_CITY = Site(lat_deg=19.43, lon_deg=-99.13, alt_m=2240.0)
 
-# 3U CubeSat, 4 kg, 10 x 10 x 34 cm: a uniform box gives diag(0.042, 0.042, 0.0067); mass concentrated
-# near the long axis (batteries, boards) brings the transverse moments to ~0.033. Small products of
-# inertia make the tumble generic (no symmetry, principal axes off the body axes).
-CUBESAT_3U = dyn.RigidBody(inertia_body_kg_m2=np.array([[0.0335, 0.0004, -0.0002],
-                                                        [0.0004, 0.0318, 0.0003],
-                                                        [-0.0002, 0.0003, 0.0071]]), mass_kg=4.0)
-TUMBLE_RATE_RANGE_DEG_S = (3.0, 5.0)        # initial tumble magnitude, uniform
 DEFAULT_ORBIT_ALT_KM = 500.0
 DEFAULT_ORBIT_INC_DEG = 97.4
-ORBIT_KNOT_STEP_S = 10.0                    # sgp4 samples for the gravity-gradient torque (Hermite)
-GNSS_RATE_HZ = 1.0
 
 # Air-bearing table (thesis eq. 3.31): mass, inertia about the bearing's centre of rotation, and the
 # centre-of-mass offset from it (body axes; +z = down when level: below the centre -> stable pendulum,
@@ -288,22 +284,7 @@ def sample_times_ns(start_t_ns: int, duration_s: float, rate_hz: float) -> np.nd
     return np.int64(start_t_ns) + np.rint(k * (NS_PER_S / rate_hz)).astype(np.int64)
 
 
-@dataclass(frozen=True, eq=False)
-class _Streams:
-    init: np.random.Generator
-    gyro: np.random.Generator
-    mag: np.random.Generator
-    accel: np.random.Generator
-
-
-def _streams(seed: int) -> _Streams:
-    children = np.random.SeedSequence(seed).spawn(4)
-    return _Streams(*(np.random.default_rng(c) for c in children))
-
-
-def _rotate_into_body(q_ref_body_wxyz: np.ndarray, v_ref: np.ndarray) -> np.ndarray:
-    """v_body = R_ref_body^T v_ref, row-wise."""
-    return np.einsum("nji,nj->ni", dyn.quat_wxyz_to_matrix(q_ref_body_wxyz), v_ref)
+_rotate_into_body = dyn.rotate_into_body
 
 
 def _lab_field_ned_T(site: Site, t_ns: np.ndarray) -> np.ndarray:
@@ -321,7 +302,9 @@ def _lab_field_ned_T(site: Site, t_ns: np.ndarray) -> np.ndarray:
 
 def run_scenario(cfg: ScenarioConfig) -> Measurements:
     """Run one resolved ScenarioConfig."""
-    rngs = _streams(cfg.seed)
+    if cfg.scenario == "orbit":           # one generator of blocks, shared with the live stream
+        return orbit_measurements(cfg)
+    rngs = random_streams(cfg.seed)
     if cfg.scenario == "handheld":
         return _run_handheld(cfg, rngs)
     gyro_t = sample_times_ns(cfg.start_t_ns, cfg.duration_s, cfg.gyro_rate_hz)
@@ -333,70 +316,42 @@ def run_scenario(cfg: ScenarioConfig) -> Measurements:
         return (t_ns - cfg.start_t_ns) * 1e-9
 
     notes: dict = {"scenario": cfg.scenario, "seed": cfg.seed}
-    accel = None
     gnss = None
-    if cfg.scenario == "orbit":
-        frame = "eci"
-        q0 = dyn.random_quat_wxyz(rngs.init)
-        axis = dyn.random_unit_vector(rngs.init)
-        w0 = axis * rngs.init.uniform(*TUMBLE_RATE_RANGE_DEG_S) * DEG2RAD
-        torque = None
-        if cfg.gravity_gradient:
-            knots_s = np.arange(0.0, t_end_s + 2.0 * ORBIT_KNOT_STEP_S, ORBIT_KNOT_STEP_S)
-            r_k, v_k = field.orbit_eci(cfg.tle, cfg.start_t_ns + np.rint(knots_s * 1e9).astype(np.int64))
-            pos = dyn.HermitePosition(0.0, ORBIT_KNOT_STEP_S, r_k, v_k)
-            torque = dyn.GravityGradientTorque(CUBESAT_3U, pos)
-        traj = dyn.propagate_rigid_body(CUBESAT_3U, q0, w0, t_end_s, torque=torque)
-        notes["integrator_steps"] = traj.n_steps
-
-        def b_ref_T(t_ns):
-            r_eci_m, _ = field.orbit_eci(cfg.tle, t_ns)
-            return field.field_eci_T(t_ns, r_eci_m)
-
-        def sensed_extra(t_ns, q):      # the reference frame is inertial
-            return 0.0
-
-        gnss_t = sample_times_ns(cfg.start_t_ns, cfg.duration_s, GNSS_RATE_HZ)
-        r_eci_m, _ = field.orbit_eci(cfg.tle, gnss_t)
-        r_ecef_m = np.einsum("nji,nj->ni", frames.R_eci_ecef(gnss_t), r_eci_m)
-        lat, lon, alt = frames.ecef_to_geodetic(r_ecef_m)
-        gnss = GnssTrack(gnss_t, lat, lon, alt)
-        q_at_gyro = None
+    # the lab scenarios (the orbit: fusion.simulate.orbit, above)
+    frame = "ned"
+    site = cfg.site
+    heading = rngs.init.uniform(0.0, 2.0 * np.pi)
+    q0 = dyn.quat_about_z_wxyz(heading)[0]           # level, random heading
+    if cfg.scenario == "lab-static":
+        traj = dyn.ConstantAttitude(q0)
+    elif not cfg.free_platform:
+        traj = dyn.YawTurn(q0, LAB_TURN_YAW_CHANGE_DEG * DEG2RAD, LAB_TURN_REST_BEFORE_S, LAB_TURN_DURATION_S)
+    elif t_end_s <= LAB_TURN_REST_BEFORE_S:
+        traj = dyn.ConstantAttitude(q0)
     else:
-        frame = "ned"
-        site = cfg.site
-        heading = rngs.init.uniform(0.0, 2.0 * np.pi)
-        q0 = dyn.quat_about_z_wxyz(heading)[0]           # level, random heading
-        if cfg.scenario == "lab-static":
-            traj = dyn.ConstantAttitude(q0)
-        elif not cfg.free_platform:
-            traj = dyn.YawTurn(q0, LAB_TURN_YAW_CHANGE_DEG * DEG2RAD, LAB_TURN_REST_BEFORE_S, LAB_TURN_DURATION_S)
-        elif t_end_s <= LAB_TURN_REST_BEFORE_S:
-            traj = dyn.ConstantAttitude(q0)
-        else:
-            g_ned = np.array([0.0, 0.0, normal_gravity_m_s2(site.lat_deg, site.alt_m)])
-            torque = dyn.PendulumTorque(AIR_BEARING_TABLE.mass_kg, AIR_BEARING_R_CM_BODY_M, g_ned)
-            w_release = np.array([0.0, 0.0, LAB_TURN_YAW_CHANGE_DEG * DEG2RAD / LAB_TURN_DURATION_S])
-            traj = dyn.propagate_rigid_body(AIR_BEARING_TABLE, q0, w_release, t_end_s, torque=torque,
-                                            t_start_s=LAB_TURN_REST_BEFORE_S, held_before_start=True)
-            notes["integrator_steps"] = traj.n_steps
-        omega_ie_ned = dyn.earth_rate_ned_rad_s(site.lat_deg)
+        g_ned = np.array([0.0, 0.0, normal_gravity_m_s2(site.lat_deg, site.alt_m)])
+        torque = dyn.PendulumTorque(AIR_BEARING_TABLE.mass_kg, AIR_BEARING_R_CM_BODY_M, g_ned)
+        w_release = np.array([0.0, 0.0, LAB_TURN_YAW_CHANGE_DEG * DEG2RAD / LAB_TURN_DURATION_S])
+        traj = dyn.propagate_rigid_body(AIR_BEARING_TABLE, q0, w_release, t_end_s, torque=torque,
+                                        t_start_s=LAB_TURN_REST_BEFORE_S, held_before_start=True)
+        notes["integrator_steps"] = traj.n_steps
+    omega_ie_ned = dyn.earth_rate_ned_rad_s(site.lat_deg)
 
-        def b_ref_T(t_ns):
-            return _lab_field_ned_T(site, t_ns)
+    def b_ref_T(t_ns):
+        return _lab_field_ned_T(site, t_ns)
 
-        def sensed_extra(t_ns, q):
-            if not cfg.earth_rate:
-                return 0.0
-            return _rotate_into_body(q, np.broadcast_to(omega_ie_ned, (len(t_ns), 3)))
+    def sensed_extra(t_ns, q):
+        if not cfg.earth_rate:
+            return 0.0
+        return _rotate_into_body(q, np.broadcast_to(omega_ie_ned, (len(t_ns), 3)))
 
-        # the IMU sits at the bearing's centre of rotation: it feels only the reaction to gravity
-        g = normal_gravity_m_s2(site.lat_deg, site.alt_m)
-        q_at_gyro = traj.q_ref_body_wxyz(ts(gyro_t))
-        f_body = _rotate_into_body(q_at_gyro, np.broadcast_to([0.0, 0.0, -g], (len(gyro_t), 3)))
-        accel = accel_measure(cfg.gyro_profile, gyro_t, f_body, rngs.accel)
-        notes["gravity_m_s2"] = g
-        notes["earth_rate_sensed"] = cfg.earth_rate
+    # the IMU sits at the bearing's centre of rotation: it feels only the reaction to gravity
+    g = normal_gravity_m_s2(site.lat_deg, site.alt_m)
+    q_at_gyro = traj.q_ref_body_wxyz(ts(gyro_t))
+    f_body = _rotate_into_body(q_at_gyro, np.broadcast_to([0.0, 0.0, -g], (len(gyro_t), 3)))
+    accel = accel_measure(cfg.gyro_profile, gyro_t, f_body, rngs.accel)
+    notes["gravity_m_s2"] = g
+    notes["earth_rate_sensed"] = cfg.earth_rate
 
     # gyro
     omega_sensed = traj.omega_body_rad_s(ts(gyro_t)) + sensed_extra(gyro_t, q_at_gyro)
@@ -433,7 +388,7 @@ def _sensor_names(cfg: ScenarioConfig) -> dict:
     return {} if cfg.anonymous else {"gyro": cfg.gyro_profile.name, "mag": cfg.mag_profile.name}
 
 
-def _run_handheld(cfg: ScenarioConfig, rngs: _Streams) -> Measurements:
+def _run_handheld(cfg: ScenarioConfig, rngs: RandomStreams) -> Measurements:
     """The walking phone (module docstring; ``fusion.simulate.handheld``). Random draws: the initial
     heading, the gait phases, the two clocks and the building's field from four children of the
     ``init`` stream; gyro, magnetometer and accelerometer noise from their own streams."""

@@ -60,14 +60,18 @@ def _rate_hz(t_ns: np.ndarray, what: str) -> float:
     return 1e9 / float(np.median(dt_ns))
 
 
-def _lowpass(x: np.ndarray, cutoff_hz: Optional[float], order: int, rate_hz: float, who: str):
-    """Butterworth low-pass along axis 0, started in steady state at x[0]; returns (y, delay_s)."""
-    if cutoff_hz is None:
-        return x, 0.0
+def _check_lowpass(cutoff_hz: float, rate_hz: float, who: str) -> None:
     if not cutoff_hz < 0.45 * rate_hz:
         raise ConfigError(f"{who}: low-pass at {cutoff_hz} Hz needs a sample rate above "
                           f"{cutoff_hz / 0.45:.3g} Hz, got {rate_hz:.6g} Hz; raise the rate or use a profile "
                           f"with lowpass_hz=None")
+
+
+def _lowpass(x: np.ndarray, cutoff_hz: Optional[float], order: int, rate_hz: float, who: str):
+    """Butterworth low-pass along axis 0, started in steady state at x[0]; returns (y, delay_s)."""
+    if cutoff_hz is None:
+        return x, 0.0
+    _check_lowpass(cutoff_hz, rate_hz, who)
     b, a = lowpass_design(cutoff_hz, order, rate_hz)
     zi = signal.lfilter_zi(b, a)[:, None] * x[0][None, :]
     y, _ = signal.lfilter(b, a, x, axis=0, zi=zi)
@@ -85,31 +89,93 @@ def _digitise(x: np.ndarray, quantize: bool, lsb: float, bits: int, full_scale: 
     return np.clip(x, -full_scale, full_scale), n_sat
 
 
+class GyroModel:
+    """The gyro model of the module docstring as a process: the bias random walk, the Butterworth
+    low-pass (started at rest on the first raw sample) and the quantiser carry their state from one
+    call of ``measure`` to the next, so a run measured in consecutive pieces gives bit for bit what
+    one call on the whole run gives (``gyro_measure`` is that one call; the simulated orbit stream,
+    ``fusion.simulate.orbit.orbit_blocks``, makes one call per block).
+
+    Random draws, in order, from two children of ``rng`` (bias, then noise) so that a longer run keeps
+    the same turn-on bias. ``rate_hz`` sets the per-sample white noise and the low-pass (the chip's
+    own clock); the bias random walk uses the actual stamp intervals.
+    """
+
+    def __init__(self, profile: GyroProfile, rate_hz: float, rng: np.random.Generator):
+        self.profile = profile
+        self.rate_hz = float(rate_hz)
+        self._rng_bias, self._rng_noise = rng.spawn(2)
+        self.bias0_body_rad_s = (profile.turn_on_bias_body_rad_s
+                                 + profile.turn_on_bias_sigma_rad_s * self._rng_bias.standard_normal(3))
+        self._sigma_white_rad_s = profile.white_noise_sigma_rad_s(self.rate_hz)
+        self._ba = None
+        self.lowpass_delay_s = 0.0
+        if profile.lowpass_hz is not None:
+            _check_lowpass(profile.lowpass_hz, self.rate_hz, f"gyro profile {profile.name!r}")
+            self._ba = lowpass_design(profile.lowpass_hz, profile.lowpass_order, self.rate_hz)
+            self.lowpass_delay_s = dc_group_delay_s(*self._ba, self.rate_hz)
+        self._zi = None
+        # the bias walk: bias_k = bias_0 + S_k, S_k the running sum of the steps (kept as a sum, so
+        # pieces add up in the same order as one cumulative sum over the whole run)
+        self._last_t_ns: Optional[int] = None
+        self._steps_sum = np.zeros(3)
+        self._lookahead = None              # (t_ns, bias) of a sample drawn ahead by bias_at
+
+    def bias_at(self, t_ns: np.ndarray) -> np.ndarray:
+        """The true bias (N, 3) at strictly increasing stamps after the last one drawn (the first may
+        repeat it: that sample's bias is returned again, not redrawn). ``measure`` calls it; a caller
+        may also draw one sample ahead (truth interpolation across a block's end) and then measure
+        from that sample on."""
+        t_ns = np.asarray(t_ns, dtype=np.int64)
+        out = np.empty((len(t_ns), 3))
+        if not len(t_ns):
+            return out
+        k = 0
+        if self._last_t_ns is not None and int(t_ns[0]) == self._last_t_ns:
+            out[0] = self.bias0_body_rad_s + self._steps_sum
+            k = 1
+        elif self._last_t_ns is None:
+            out[0] = self.bias0_body_rad_s
+            k = 1
+            self._last_t_ns = int(t_ns[0])
+        if k < len(t_ns):
+            prev = np.concatenate([[self._last_t_ns], t_ns[k:-1]])
+            dt_s = (t_ns[k:] - prev) * 1e-9
+            if np.any(dt_s <= 0):
+                raise ConfigError("gyro model: expected stamps increasing past the last one measured")
+            steps = self._rng_bias.standard_normal((len(dt_s), 3)) * (
+                self.profile.bias_rw_rad_s2_sqrt_hz * np.sqrt(dt_s))[:, None]
+            sums = np.cumsum(np.vstack([self._steps_sum, steps]), axis=0)[1:]
+            out[k:] = self.bias0_body_rad_s + sums
+            self._steps_sum = sums[-1].copy()
+        self._last_t_ns = int(t_ns[-1])
+        return out
+
+    def measure(self, t_ns: np.ndarray, omega_true_body_rad_s: np.ndarray) -> GyroOutput:
+        """Corrupt a true body rate (N, 3) at ``t_ns`` (int64, continuing the previous call's stamps)."""
+        p = self.profile
+        bias = self.bias_at(t_ns)
+        raw = omega_true_body_rad_s + bias + self._rng_noise.standard_normal((len(bias), 3)) * self._sigma_white_rad_s
+        if self._ba is not None and len(raw):
+            b, a = self._ba
+            if self._zi is None:
+                self._zi = signal.lfilter_zi(b, a)[:, None] * raw[0][None, :]
+            raw, self._zi = signal.lfilter(b, a, raw, axis=0, zi=self._zi)
+        meas, n_sat = _digitise(raw, p.quantize, p.lsb_rad_s, p.bits, p.range_rad_s)
+        return GyroOutput(meas, bias, n_sat, self.lowpass_delay_s)
+
+
 def gyro_measure(profile: GyroProfile, t_ns: np.ndarray, omega_true_body_rad_s: np.ndarray,
                  rng: np.random.Generator) -> GyroOutput:
-    """Corrupt a true body rate (N, 3) sampled at ``t_ns`` (int64) with ``profile``.
+    """Corrupt a true body rate (N, 3) sampled at ``t_ns`` (int64) with ``profile``: one call of a fresh
+    ``GyroModel``.
 
     Irregular stamps (the handheld scenario's phone clock): the per-sample white noise and the low-pass
     use the median rate (the chip samples on its own clock; the filter is applied to the sequence as
     sampled), the bias random walk uses the actual intervals.
-
-    Random draws, in order, from two children of ``rng`` (bias, then noise) so that a longer run keeps
-    the same turn-on bias.
     """
     t_ns = np.asarray(t_ns, dtype=np.int64)
-    rate_hz = _rate_hz(t_ns, "gyro_t_ns")
-    n = len(t_ns)
-    rng_bias, rng_noise = rng.spawn(2)
-    bias0 = profile.turn_on_bias_body_rad_s + profile.turn_on_bias_sigma_rad_s * rng_bias.standard_normal(3)
-    dt_s = np.diff(t_ns) * 1e-9
-    steps = rng_bias.standard_normal((n - 1, 3)) * (profile.bias_rw_rad_s2_sqrt_hz * np.sqrt(dt_s))[:, None]
-    bias = np.vstack([bias0, bias0 + np.cumsum(steps, axis=0)])
-    noise = rng_noise.standard_normal((n, 3)) * profile.white_noise_sigma_rad_s(rate_hz)
-    raw = omega_true_body_rad_s + bias + noise
-    filtered, delay_s = _lowpass(raw, profile.lowpass_hz, profile.lowpass_order, rate_hz,
-                                 f"gyro profile {profile.name!r}")
-    meas, n_sat = _digitise(filtered, profile.quantize, profile.lsb_rad_s, profile.bits, profile.range_rad_s)
-    return GyroOutput(meas, bias, n_sat, delay_s)
+    return GyroModel(profile, _rate_hz(t_ns, "gyro_t_ns"), rng).measure(t_ns, omega_true_body_rad_s)
 
 
 def accel_measure(profile: GyroProfile, t_ns: np.ndarray, specific_force_body_m_s2: np.ndarray,
@@ -133,6 +199,21 @@ def mag_measure(profile: MagProfile, b_true_body_T: np.ndarray, rng: np.random.G
     b = np.asarray(b_true_body_T, dtype=float) @ profile.soft_iron.T + profile.hard_iron_T
     b = b + profile.noise_sigma_T * rng.standard_normal(b.shape)
     return _digitise(b, profile.quantize, profile.lsb_T, profile.bits, profile.range_T)
+
+
+# ----------------------------------------------------------------------------- random streams
+
+@dataclass(frozen=True, eq=False)
+class RandomStreams:
+    init: np.random.Generator           # initial conditions (attitude, tumble, heading, gait, clocks)
+    gyro: np.random.Generator
+    mag: np.random.Generator
+    accel: np.random.Generator
+
+
+def random_streams(seed: int) -> RandomStreams:
+    """One ``numpy.random.SeedSequence(seed)`` split into the simulator's four independent streams."""
+    return RandomStreams(*(np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(4)))
 
 
 # ----------------------------------------------------------------------------- a phone's clock
