@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from fusion.errors import ConfigError
 from fusion.estimators.setup import RunOptions, resolve
-from fusion.live.recorder import StreamingRecorder
+from fusion.live.recorder import Recorder
 from fusion.live.session import LiveSession
 from fusion.live.sources import StreamReplay, open_stream
 from fusion.live.status import LiveOptions
@@ -46,7 +46,8 @@ class StreamedRun:
 
 def run_streamed(log, out, options=None, *, site=None, imu_topic=None, mag_topic=None, warn=None) -> StreamedRun:
     """``fusion run --stream``: the fixed-lag smoother over a streamed replay of ``log`` at full speed, the
-    estimates written to ``out`` as they come (``logs.writer.FusedStreamWriter``); progress on stderr.
+    estimates and their diagnostic topics written to ``out`` as they come (``fusion.live.Recorder``);
+    progress on stderr.
     ``options`` are the run's ``RunOptions`` (resolved with the first part of the log); ``warn`` gets
     each of the setup's warnings before the run starts."""
     options = options or RunOptions()
@@ -59,7 +60,7 @@ def run_streamed(log, out, options=None, *, site=None, imu_topic=None, mag_topic
         warn(w)
     config = setup.config
     source = StreamReplay(stream, config.frame, first_part=first, parts=parts)
-    recorder = StreamingRecorder(str(out), "fixed-lag (streamed)", config.frame)
+    recorder = Recorder(str(out), "fixed-lag (streamed)", config.frame)
     progress = _Progress()
     session = LiveSession(source, config, LiveOptions(speed=None, estimator="fixed-lag"), [progress, recorder])
     t0 = time.perf_counter()

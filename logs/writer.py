@@ -17,6 +17,7 @@ Topics written by ``write_fused`` (see ``logs/__init__``): ``/fusion/imu``, ``/f
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 from typing import Optional
@@ -171,11 +172,11 @@ def write_fused(path, est: Estimate, *, copy_from: Optional[str] = None, dense: 
         out.finish()
 
 
-def write_recording(path, meas: Measurements, est: Estimate, *, metadata: Optional[dict] = None,
-                    extras: Optional[FusedExtras] = None) -> None:
-    """An input log (``write_log``: the measurements, their site and metadata) with the estimate's output
-    topics in the same file, atomically: what ``fusion live --serial --record`` leaves, so that
-    ``fusion run`` can estimate the session again and ``fusion report`` can show it."""
+def write_recording(path, meas: Measurements, fused_path, *, metadata: Optional[dict] = None) -> None:
+    """An input log (``write_log``: the measurements, their site and metadata) and every message and
+    record of the fused file at ``fused_path`` (``FusedStreamWriter``'s output) in one file, atomically:
+    what ``fusion live --serial --record`` leaves, so that ``fusion run`` can estimate the session again
+    and ``fusion report`` can show it. ``fused_path`` is only read."""
     folder = os.path.dirname(os.path.abspath(os.fspath(path)))
     if not os.path.isdir(folder):
         raise ConfigError(f"{os.fspath(path)}: expected an existing output folder, got none at {folder}")
@@ -183,7 +184,12 @@ def write_recording(path, meas: Measurements, est: Estimate, *, metadata: Option
     os.close(fd)
     try:
         write_log(stage, meas, metadata=metadata)
-        write_fused(path, est, copy_from=stage, extras=extras)
+        inputs, fused = scan_mcap(stage, keep_all=True), scan_mcap(fused_path, keep_all=True)
+        with atomic_output(path, "MCAP output", LogError) as stream:
+            out = McapFile(stream)
+            copy_input(out, inputs)
+            copy_input(out, fused, keep_fused=True)
+            out.finish()
     finally:
         if os.path.exists(stage):
             os.unlink(stage)
@@ -260,10 +266,13 @@ def fused_messages(frame: str, t_ns, q_ref_body_wxyz, gyro_bias_body_rad_s, cov_
 
 class FusedStreamWriter:
     """``write_fused``'s output topics written as the estimates come (a day-long run keeps no history):
-    ``append`` one epoch at a time; every ``flush_every`` epochs they go out as chunks. The file is
-    built under a temporary name in the target folder and renamed into place by ``close()`` (atomic,
-    as every output); ``abort()`` (or an exception) leaves nothing at ``path``. No input messages are
-    copied (``write_fused(copy_from=...)`` would need the whole input)."""
+    ``append`` one epoch at a time, with its diagnostic rows (``extras``: a ``FusedExtras`` of that
+    update, ``fusion.output_extras.update_extras``) when given, so the file has ``write_fused``'s
+    diagnostic topics too (/fusion/mag_residual, /fusion/attitude_error, /tf ``body_truth``,
+    /truth/gyro_bias); every ``flush_every`` epochs they go out as chunks. The file is built under a
+    temporary name in the target folder and renamed into place by ``close()`` (atomic, as every
+    output); ``abort()`` (or an exception) leaves nothing at ``path``. No input messages are copied
+    (``write_fused(copy_from=...)`` would need the whole input; ``write_recording`` joins one later)."""
 
     def __init__(self, path, estimator: str, frame: str, *, flush_every: int = 3600):
         if frame not in REFERENCE_FRAMES:
@@ -272,14 +281,17 @@ class FusedStreamWriter:
         self._cm = atomic_output(path, "MCAP output", LogError)
         self._out = McapFile(self._cm.__enter__())
         self._rows: list = []
+        self._extras: list[FusedExtras] = []
         self.epochs = 0
         self._open = True
 
     def append(self, t_ns: int, q_ref_body_wxyz, gyro_bias_body_rad_s, cov_att_rad2, cov_bias_rad2_s2,
-               omega_body_rad_s=None) -> None:
+               omega_body_rad_s=None, extras: Optional[FusedExtras] = None) -> None:
         self._rows.append((int(t_ns), np.asarray(q_ref_body_wxyz, float), np.asarray(gyro_bias_body_rad_s, float),
                            np.asarray(cov_att_rad2, float), np.asarray(cov_bias_rad2_s2, float),
                            np.zeros(3) if omega_body_rad_s is None else np.asarray(omega_body_rad_s, float)))
+        if extras is not None:
+            self._extras.append(extras)
         self.epochs += 1
         if len(self._rows) >= self.flush_every:
             self._flush()
@@ -288,9 +300,10 @@ class FusedStreamWriter:
         if not self._rows:
             return
         cols = list(zip(*self._rows))
-        self._rows = []
+        extras = _joined_extras(self._extras)
+        self._rows, self._extras = [], []
         _fused_topics(self._out, self.frame, np.array(cols[0], dtype=np.int64), np.stack(cols[1]),
-                      np.stack(cols[2]), np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]))
+                      np.stack(cols[2]), np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]), extras=extras)
         self._out.flush()
 
     def close(self) -> str:
@@ -310,10 +323,27 @@ class FusedStreamWriter:
             self._cm.__exit__(RuntimeError, RuntimeError("aborted"), None)
 
 
-def copy_input(out: McapFile, scan) -> None:
+def _joined_extras(items: list) -> Optional[FusedExtras]:
+    """The diagnostic rows of several updates as one ``FusedExtras`` (each series joined in order)."""
+    if not items:
+        return None
+    kw: dict = {}
+    for f in dataclasses.fields(FusedExtras):
+        if f.name == "mag_sigma_T":
+            continue
+        parts = [getattr(x, f.name) for x in items if getattr(x, f.name) is not None]
+        if parts:
+            kw[f.name] = np.concatenate(parts)
+    return FusedExtras(mag_sigma_T=items[-1].mag_sigma_T, **kw)
+
+
+def copy_input(out: McapFile, scan, *, keep_fused: bool = False) -> None:
+    """Every schema, channel, message, metadata record and attachment of ``scan`` into ``out``; unless
+    ``keep_fused``, the output topics (``FUSED_TOPICS``; of a fused input also ``/tf`` and its ``fusion``
+    record) are left out, for the new estimate to replace."""
     meta_names = {name for name, _ in scan.metadata}
-    was_fused = "fusion" in meta_names
-    dropped = set(FUSED_TOPICS) | ({S.TOPIC_TF} if was_fused else set())
+    was_fused = "fusion" in meta_names and not keep_fused
+    dropped = (set(FUSED_TOPICS) if not keep_fused else set()) | ({S.TOPIC_TF} if was_fused else set())
     schema_ids = {0: 0}
     for sid, schema in sorted(scan.schemas.items()):
         schema_ids[sid] = out.register_schema(schema.name, schema.encoding, schema.data)

@@ -110,10 +110,42 @@ def test_live_session_equals_the_batch_filtered_estimate(scenario, duration_s, k
     config = config_from_profiles(get_gyro_profile("mpu6050"), get_mag_profile("hmc5883l"), 100.0,
                                   frame=default_frame(meas), lag_s=LAG_S, keyframe_dt_s=keyframe_dt_s,
                                   rest_detection=False)
-    rec = live.Recorder(str(tmp_path / "unused.mcap"), estimator, config.frame)
+    rec = live.Recorder(str(tmp_path / "live.mcap"), estimator, config.frame)
     live.LiveSession(live.LogReplay(meas, config.frame), config, live.LiveOptions(speed=None, estimator=estimator),
                      sinks=[rec]).run()
-    _assert_same_estimates(rec.estimate(), _batch_filtered(meas, config, estimator))
+    _assert_same_estimates(read_fused(rec.close()), _batch_filtered(meas, config, estimator))
+
+
+def test_recorder_streams_the_diagnostic_rows_across_chunk_flushes(tmp_path):
+    # the recorder's writer holds at most flush_every updates; every update's diagnostic rows must reach
+    # the file across the flushes, in order, bit for bit (float64 CDR), beside the estimate rows
+    from fusion.types import FusedExtras
+    from logs import schemas as S
+    from logs.mcap_walk import scan_mcap
+    from logs.topics import decode_topic
+    from logs.writer import FusedStreamWriter
+    rng = np.random.default_rng(1)
+    n, mag_sigma_T = 23, 3e-7
+    t = 1_780_272_000_000_000_000 + np.arange(n, dtype=np.int64) * 1_000_000_000
+    q = Rotation.random(n, random_state=2).as_quat()[:, [3, 0, 1, 2]]
+    residual_T, error_rad = rng.normal(0, 3e-7, (n, 3)), rng.normal(0, 1e-3, (n, 3))
+    w = FusedStreamWriter(tmp_path / "r.mcap", "fixed-lag", "eci", flush_every=7)      # flushes at 7, 14, 21
+    for k in range(n):
+        ex = FusedExtras(mag_t_ns=t[k:k + 1] - 50_000_000, mag_residual_body_T=residual_T[k:k + 1],
+                         mag_sigma_T=mag_sigma_T, truth_t_ns=t[k:k + 1], truth_q_ref_body_wxyz=q[k:k + 1],
+                         error_t_ns=t[k:k + 1], error_rotvec_ref_rad=error_rad[k:k + 1])
+        w.append(t[k], q[k], np.full(3, 1e-4), np.eye(3) * 1e-6, np.eye(3) * 1e-10, np.zeros(3), extras=ex)
+    w.close()
+    scan = scan_mcap(tmp_path / "r.mcap")
+    res = decode_topic(scan, S.TOPIC_FUSED_MAG_RESIDUAL, S.MAG_RESIDUAL, "test")
+    np.testing.assert_array_equal(res["stamp_ns"], t - 50_000_000)
+    np.testing.assert_array_equal(res["residual_tesla"], residual_T)
+    np.testing.assert_allclose(res["normalized"], np.linalg.norm(residual_T, axis=1) / mag_sigma_T, rtol=1e-15)
+    err = decode_topic(scan, S.TOPIC_FUSED_ATT_ERROR, S.ATTITUDE_ERROR, "test")
+    np.testing.assert_array_equal(err["rotation_vector_rad"], error_rad)
+    tf = decode_topic(scan, S.TOPIC_TF, scan.topics()[S.TOPIC_TF][0].schema_name, "test")
+    assert sorted(tf["child_frame_id"]).count(S.TRUTH_BODY_FRAME_ID) == n
+    np.testing.assert_array_equal(read_fused(tmp_path / "r.mcap").t_ns, t)
 
 
 def test_estimates_do_not_depend_on_how_the_stream_is_cut():
@@ -154,10 +186,10 @@ def _disturbed_orbit(seed=3):
 
 
 def _live_run(meas, config, tmp_path):
-    rec = live.Recorder(str(tmp_path / "unused.mcap"), "fixed-lag", config.frame)
+    rec = live.Recorder(str(tmp_path / f"live_{config.mag_gate_fraction:g}.mcap"), "fixed-lag", config.frame)
     summary = live.LiveSession(live.LogReplay(meas, config.frame), config,
                                live.LiveOptions(speed=None, estimator="fixed-lag"), sinks=[rec]).run()
-    est = rec.estimate()
+    est = read_fused(rec.close())
     err, _ = attitude_error_ref_rad(est, meas.truth)
     t = (est.t_ns - est.t_ns[0]) * 1e-9
     return summary, est, t, np.degrees(np.linalg.norm(err, axis=1))

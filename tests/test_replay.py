@@ -1,6 +1,6 @@
 """Bounded-memory replay (issue #10, resource bounds): ``logs.stream.LogStream`` reads a log part by part,
 ``fusion.live.sources.StreamReplay`` cuts the parts into the live engine's blocks, and ``fusion run --stream``
-writes the estimates as they come (``logs.writer.FusedStreamWriter``).
+writes the estimates and their diagnostic topics as they come (``fusion.live.Recorder``).
 
 Equality is exact (same samples, same order, same float operations): the streamed path changes where
 the data sits in memory, not what is computed. The memory test compares peak traced allocations for
@@ -87,6 +87,17 @@ def test_run_stream_equals_the_fixed_lag_run(logs_, tmp_path, capsys):
     np.testing.assert_allclose(a.cov_att_rad2, b.cov_att_rad2, rtol=1e-9, atol=0)
     s = json.loads((tmp_path / "b.json").read_text())
     assert s["record_epochs"] == len(a.t_ns) and s["reader_notes"]["streamed"] is True
+    # the streamed file has the run's output topics, diagnostic ones too (the run copies the input's
+    # topics besides): one Foxglove layout opens both
+    from fusion.foxglove_layout import layout
+    from logs.mcap_walk import scan_mcap
+    from logs.writer import FUSED_SCHEMAS
+    from tests.layout_check import check_file
+    topics_a, topics_b = (set(scan_mcap(tmp_path / n).topics()) for n in ("a.mcap", "b.mcap"))
+    assert set(FUSED_SCHEMAS) <= topics_b and set(FUSED_SCHEMAS) <= topics_a
+    assert topics_b == set(FUSED_SCHEMAS), topics_b - set(FUSED_SCHEMAS)
+    for name in ("a.mcap", "b.mcap"):
+        check_file(tmp_path / name, layout("eci"), "eci", truth=True)
 
 
 def test_run_stream_refuses_what_needs_the_whole_log(logs_, tmp_path, capsys):

@@ -83,15 +83,16 @@ shorter than the log), a ``--speed max`` replay still equals ``fusion run``.
 Bounded memory in fixed-lag mode: ``StreamProblem`` forgets rows behind the newest interval, the
 ``IncrementalGraph`` result lists are drained after every update, latency percentiles come from a
 fixed histogram, and truth is kept for two blocks. ``--estimator isam2`` keeps the full history
-(GTSAM_NOTES: its cost and memory grow with the keyframe count); ``--record`` keeps the recorded
-estimate (~0.25 kB per keyframe, ~20 MB a day at 1 s keyframes). ``benchmarks/bench_live_memory.py``
+(GTSAM_NOTES: its cost and memory grow with the keyframe count); ``--record`` streams the estimate and
+its diagnostic topics to disk, holding at most an hour of keyframes (``fusion.live.Recorder``).
+``benchmarks/bench_live_memory.py``
 measures RSS over six simulated hours.
 
 Stopping
 --------
 Ctrl-C (SIGINT) or SIGTERM stops cleanly: the data that arrived is processed (if the alignment was
 still waiting, it aligns on what it has, as the batch estimators would on a log ending there; a
-second Ctrl-C skips this), the ``--record`` file is written (``logs.writer.write_fused``: atomic,
+second Ctrl-C skips this), the ``--record`` file is finished (``logs.writer.FusedStreamWriter``: renamed into place,
 complete and readable by ``logs.reader.read_fused``), the final summary prints (latency p50 / p95 /
 p99 / max, updates, late and dropped messages) and the exit status is 0.
 
@@ -129,14 +130,14 @@ Modules
 ``problem`` (``StreamProblem``), ``estimator`` (``LiveEstimator``, ``Update``), ``sources`` (``LogReplay``,
 ``StreamReplay``, ``OrbitStream``, the prefetch thread), ``serial`` (a board on a serial port), ``status``
 (``LiveOptions``, ``LiveStatus``, ``LiveSummary``, latency), ``session`` (``LiveSession``, ``open_source``),
-``recorder`` (``Recorder``, ``StreamingRecorder``), ``sinks`` (dashboards, ``FoxglovePublisher``). The
+``recorder`` (``Recorder``: streamed, with the diagnostic topics), ``sinks`` (dashboards, ``FoxglovePublisher``). The
 command-line face is ``fusion.cli.live``.
 """
 from __future__ import annotations
 
 from fusion.live.estimator import LIVE_ESTIMATORS, LiveEstimator, Update
 from fusion.live.problem import StreamProblem
-from fusion.live.recorder import Recorder, StreamingRecorder
+from fusion.live.recorder import Recorder
 from fusion.live.session import LiveSession, StopRequest, open_source
 from fusion.live.sinks import (BODY_FRAME, DEFAULT_HOST, DEFAULT_PORT, TRUTH_BODY_FRAME, FoxglovePublisher,
                                PlainDashboard, RichDashboard)
@@ -146,4 +147,4 @@ from fusion.live.status import LiveOptions, LiveStatus, LiveSummary
 __all__ = ["BODY_FRAME", "DEFAULT_HOST", "DEFAULT_PORT", "LIVE_ESTIMATORS", "TRUTH_BODY_FRAME", "Block",
            "FoxglovePublisher", "LiveEstimator", "LiveOptions", "LiveSession", "LiveStatus", "LiveSummary", "LogReplay",
            "OrbitStream", "PlainDashboard", "Recorder", "RichDashboard", "StopRequest", "StreamProblem",
-           "StreamReplay", "StreamingRecorder", "Update", "open_source"]
+           "StreamReplay", "Update", "open_source"]

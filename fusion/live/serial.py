@@ -53,6 +53,7 @@ run OUT.mcap`` estimates it again, ``fusion report`` shows it. The samples are k
 from __future__ import annotations
 
 import math
+import os
 import queue
 import threading
 import time
@@ -372,14 +373,34 @@ def serial_recorder(source: SerialSource):
     """The ``Recorder`` for a serial session: the measurements and the estimate in one file."""
 
     class SerialRecorder(Recorder):
+        """The estimate streamed to a staging file beside the target; ``close`` joins it with the
+        measurements into the recording (``logs.writer.write_recording``)."""
+
+        def __init__(self, path: str, estimator: str, frame: str):
+            target = os.path.abspath(os.fspath(path))
+            if os.path.isdir(target):
+                raise ConfigError(f"recording {path}: expected a file path, got a directory")
+            self._stage = os.path.join(os.path.dirname(target), f".{os.path.basename(target)}.{os.getpid()}.fused")
+            super().__init__(self._stage, estimator, frame)
+            self.path = os.fspath(path)
+
         def close(self) -> Optional[str]:
-            if self.epochs == 0:
-                return None
-            from logs.importers import IMPORT_RECORD
-            from logs.writer import write_recording
-            write_recording(self.path, source.recorded_measurements(), self.estimate(),
-                            metadata={IMPORT_RECORD: source.import_record()}, extras=self.extras())
-            return self.path
+            try:
+                if super().close() is None:
+                    return None
+                from logs.importers import IMPORT_RECORD
+                from logs.writer import write_recording
+                write_recording(self.path, source.recorded_measurements(), self._stage,
+                                metadata={IMPORT_RECORD: source.import_record()})
+                return self.path
+            finally:
+                if os.path.exists(self._stage):
+                    os.unlink(self._stage)
+
+        def abort(self) -> None:
+            super().abort()
+            if os.path.exists(self._stage):
+                os.unlink(self._stage)
 
     source.keep_measurements = True
     return SerialRecorder
