@@ -65,8 +65,9 @@ is a bias they do not cover (on the 5 Hz DLPF model, N comes out ~1 % low).
 Known limits: flicker (the bias-instability floor) is not removed before the +1/2 fit, so with a
 strong floor K is found only where the walk clearly dominates it (often an upper bound on records of
 a few hours); B read at the minimum is high when the floor is not flat there (white noise or the
-walk still contribute), as with every Allan minimum read-off. Gaps in the sample times are counted
-(``n_gaps``) but not bridged: the Allan deviation assumes uniform sampling. Rows with NaN are dropped.
+walk still contribute), as with every Allan minimum read-off. Gaps in the sample times (``fusion.gaps``)
+are counted (``n_gaps``) but not bridged: the Allan deviation assumes uniform sampling. Rows with NaN are
+dropped.
 """
 from __future__ import annotations
 

@@ -24,13 +24,13 @@ import numpy as np
 
 from fusion.allan import (BI_FACTOR, CI_LEVEL, TAU_RW_READ_S, TAU_WHITE_READ_S, allan_deviation, read_curve)
 from fusion.errors import ConfigError
+from fusion.gaps import gap_steps
 from fusion.types import Measurements
 from fusion.units import DEG_H_PER_RAD_S, NT_PER_T, RAD2DEG, S_PER_H
 
 CHANNELS = ("gyro", "mag")
 AXES = ("x", "y", "z")
 MIN_SAMPLES = 100
-GAP_FACTOR = 1.5                            # a sample interval above 1.5 x the median is a gap
 
 # names and units per channel (H2): what the result's keys end with, and the plot's display unit
 _NAMES = {
@@ -61,8 +61,8 @@ def characterize(meas: Measurements, *, channel: str = "gyro", plot_path=None) -
     in x, y, z order; intervals are [lo, hi] pairs at ``ci_level``):
 
     - ``channel``, ``source``, ``sensor_profile``, ``rate_hz``, ``duration_s``, ``n_samples``,
-      ``n_gaps`` (intervals > 1.5 x median), ``n_dropped`` (rows with NaN, removed), ``ci_level``,
-      ``ci_method``, ``plot_path``;
+      ``n_gaps`` (``fusion.gaps``: intervals > 0.5 s and 10 median periods), ``n_dropped`` (rows with
+      NaN, removed), ``ci_level``, ``ci_method``, ``plot_path``;
     - gyro: ``bias_rad_s``, ``bias_deg_h``, ``drift_angle_deg``, ``drift_deg_h``;
       magnetometer: ``mean_T``;
     - ``sample_std_<u>`` (std after removing the mean; for the magnetometer also ``noise_sigma_T``,
@@ -94,7 +94,7 @@ def characterize(meas: Measurements, *, channel: str = "gyro", plot_path=None) -
     dt_med_ns = float(np.median(dt_ns))
     rate_hz = 1e9 / dt_med_ns
     duration_s = (int(t_ns[-1]) - int(t_ns[0])) * 1e-9
-    n_gaps = int(np.count_nonzero(dt_ns > GAP_FACTOR * dt_med_ns))
+    n_gaps = int(len(gap_steps(dt_ns, dt_med_ns)))
 
     mean = x.mean(axis=0)
     std = x.std(axis=0, ddof=1)

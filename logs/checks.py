@@ -9,8 +9,8 @@ or ``nanosec`` >= 1e9) is not a time: that message is dropped, counted in
 also counts, for the estimator to react (H3: from the int64 stamps): ``<role>_backwards`` (steps
 back in file order; also ``<role>_out_of_order`` when > 0) and ``<role>_gaps``, a list of
 ``[start_s, length_s]`` (start in s since that sensor's first sample, after sorting) for every step
-longer than ``GAP_FACTOR`` (5) times the median period, at most ``MAX_GAPS_LISTED`` of them, the
-total in ``<role>_gap_count``.
+that is a gap (``fusion.gaps``: longer than 0.5 s and 10 median periods, the estimators' definition),
+at most ``MAX_GAPS_LISTED`` of them, the total in ``<role>_gap_count``.
 
 Values (gyro, magnetometer, accelerometer): a component that is +-inf or beyond
 ``VALUE_LIMIT`` (1e12, not a measurement in any unit) makes its row NaN, "not measured", as the
@@ -37,6 +37,7 @@ from typing import Optional
 import numpy as np
 
 from fusion.errors import LogError, LogUnitsError
+from fusion.gaps import gap_steps
 
 # Units gate (see module docstring). Thresholds are in SI units, tesla and rad/s.
 MAG_GATE_T = (1e-6, 1e-3)
@@ -52,7 +53,6 @@ _MAG_UNIT_GUESSES = (
 
 
 VALUE_LIMIT = 1e12                    # |component| above this is no measurement in any unit
-GAP_FACTOR = 5.0                      # a gap is a step longer than GAP_FACTOR x the median period
 MAX_GAPS_LISTED = 1000
 SATURATION_MIN_SAMPLES = 5
 SATURATION_MIN_RAD_S = 0.01           # 0.57 deg/s: above Earth rate and resting noise, below any full scale
@@ -102,7 +102,7 @@ def invalidate_rows(x: np.ndarray, *, zero_rows: bool = False) -> tuple[np.ndarr
 
 
 def timing_notes(stamp_ns: np.ndarray, role: str, notes: dict) -> None:
-    """``<role>_gaps`` ([start_s, length_s], steps > GAP_FACTOR x median period) and ``<role>_gap_count``
+    """``<role>_gaps`` ([start_s, length_s], steps that are gaps: ``fusion.gaps``) and ``<role>_gap_count``
     from sorted, unique int64 stamps."""
     gaps: list = []
     count = 0
@@ -110,7 +110,7 @@ def timing_notes(stamp_ns: np.ndarray, role: str, notes: dict) -> None:
         dt_ns = np.diff(stamp_ns)
         median_ns = float(np.median(dt_ns))
         if median_ns > 0:
-            idx = np.nonzero(dt_ns > GAP_FACTOR * median_ns)[0]
+            idx = gap_steps(dt_ns, median_ns)
             count = int(idx.size)
             start_s = (stamp_ns[idx[:MAX_GAPS_LISTED]] - stamp_ns[0]) * 1e-9
             gaps = [[float(a), float(b)] for a, b in zip(start_s, dt_ns[idx[:MAX_GAPS_LISTED]] * 1e-9)]

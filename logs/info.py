@@ -22,10 +22,11 @@ from typing import Optional
 import numpy as np
 
 from fusion.errors import LogError
+from fusion.gaps import gap_steps
 
 from . import schemas as S
 from .cdr import FAST_SCHEMAS, decode
-from .checks import (GAP_FACTOR, GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, guess_mag_unit, gyro_p99_rad_s,
+from .checks import (GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, guess_mag_unit, gyro_p99_rad_s,
                      mag_median_T, valid_rows)
 from .mcap_scan import damage_warning
 from .mcap_walk import scan_mcap
@@ -49,7 +50,7 @@ def _finite_or_none(x) -> Optional[float]:
 
 
 def _timing(stamp_ns: np.ndarray) -> dict:
-    """First/last stamp, mean rate, largest gap and gaps > GAP_FACTOR x median period."""
+    """First/last stamp, mean rate, largest step and the gaps among the steps (``fusion.gaps``)."""
     out = {"first_stamp_ns": None, "last_stamp_ns": None, "span_s": 0.0, "rate_hz": None,
            "median_period_s": None, "largest_gap_s": None, "gaps": 0, "duplicate_stamps": 0}
     if stamp_ns.size == 0:
@@ -66,7 +67,7 @@ def _timing(stamp_ns: np.ndarray) -> dict:
     median = float(np.median(dt_s))
     out["median_period_s"] = median
     out["largest_gap_s"] = float(dt_s.max())
-    out["gaps"] = int(np.sum(dt_s > GAP_FACTOR * median)) if median > 0 else 0
+    out["gaps"] = int(len(gap_steps(np.diff(t), median * 1e9))) if median > 0 else 0
     return out
 
 
@@ -112,7 +113,7 @@ def log_info(path) -> dict:
     ``span`` (``start_ns``, ``end_ns``, ``start_utc``, ``end_utc``, ``duration_s``), ``topics``
     (topic -> ``schema``, ``message_encoding``, ``count``, ``stamp_source`` ('header' or
     'log_time'), ``first_stamp_ns``, ``last_stamp_ns``, ``span_s``, ``rate_hz``, ``median_period_s``,
-    ``largest_gap_s``, ``gaps`` (steps > 5x the median period), ``duplicate_stamps``, and for
+    ``largest_gap_s``, ``gaps`` (``fusion.gaps``: steps > 0.5 s and 10 median periods), ``duplicate_stamps``, and for
     MagneticField ``nan_count`` (messages with a NaN component)), ``roles`` (gyro/mag/gnss ->
     topic or None), ``units`` (``mag_median_T``, ``mag_median_uT``, ``gyro_p99_rad_s``,
     ``gyro_median_rad_s``), ``metadata`` (name -> {key: value}), ``warnings`` (list of str).

@@ -11,10 +11,11 @@ from typing import Iterator, Optional
 import numpy as np
 
 from fusion.errors import ConfigError, LogError
+from fusion.gaps import gap_steps
 from fusion.types import Measurements, Site, Truth
 
 from . import schemas as S
-from .checks import GAP_FACTOR, MAX_GAPS_LISTED, check_units, gyro_rows, mag_rows, ordered_by_stamp
+from .checks import MAX_GAPS_LISTED, check_units, gyro_rows, mag_rows, ordered_by_stamp
 from .mcap_scan import McapScan
 from .mcap_walk import open_input, walk_file_steps
 from .reader import orbit_from_metadata, read_gnss, single_frame, site_from_metadata, xyzw_to_wxyz
@@ -229,7 +230,7 @@ class LogStream:
         return part
 
     def _gaps(self, t: np.ndarray) -> None:
-        """Gyro gaps (steps > GAP_FACTOR x the first part's median period), across parts too."""
+        """Gyro gaps (``fusion.gaps`` at the first part's median period), across parts too."""
         if not len(t):
             return
         if self._first_gyro_ns is None:
@@ -243,7 +244,7 @@ class LogStream:
             self._gyro_period_ns = float(np.median(dt))
         if not self._gyro_period_ns:
             return
-        idx = np.nonzero(dt > GAP_FACTOR * self._gyro_period_ns)[0]
+        idx = gap_steps(dt, self._gyro_period_ns)
         gaps = self.notes.setdefault("gyro_gaps", [])
         for i in idx[:max(MAX_GAPS_LISTED - len(gaps), 0)]:
             gaps.append([float((steps_t[i] - self._first_gyro_ns) * 1e-9), float(dt[i] * 1e-9)])

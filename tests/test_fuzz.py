@@ -34,7 +34,7 @@ from fusion.types import Measurements
 from logs import log_info, read_log
 from logs import cdr
 from logs import schemas as S
-from logs.checks import GAP_FACTOR
+from fusion.gaps import gap_threshold_s
 from logs.mcap_walk import MAX_CHUNK_UNCOMPRESSED_BYTES
 
 T0_NS = 1_700_000_000_000_000_000
@@ -404,14 +404,24 @@ def test_gaps_are_listed_with_start_and_length(tmp_path):
     assert notes["gyro_backwards"] == 0 and notes["gyro_duplicates"] == 0
 
 
-def test_gap_threshold_is_five_median_periods(tmp_path):
-    g = _times(500, 10_000_000)
-    g[250:] += 40_000_000                              # one step of 50 ms = 5 x 10 ms: not a gap
-    g[400:] += 41_000_000                              # one step of 51 ms: a gap
-    notes = read_log(_write_raw(tmp_path / "g.mcap", g, _times(50, 100_000_000))).notes
-    assert GAP_FACTOR == 5.0
-    assert notes["gyro_gap_count"] == 1
-    assert notes["gyro_gaps"][0][1] == pytest.approx(0.051, abs=1e-12)
+def test_gap_is_the_estimators_gap_half_a_second_and_ten_periods(tmp_path):
+    # one definition (fusion.gaps): the reader's notes count exactly the steps the estimators will not
+    # integrate across (graph.gyro_gap_threshold_s with the default gap_s); at 100 Hz the 0.5 s floor
+    # decides, at 10 Hz ten periods (1 s) do
+    from fusion.estimators.base import EstimatorConfig
+    from fusion.estimators.graph import gyro_gap_threshold_s
+    for period_s in (0.01, 0.1, 0.005):
+        assert gap_threshold_s(period_s) == gyro_gap_threshold_s(EstimatorConfig(), period_s)
+    g = _times(1000, 10_000_000)
+    g[300:] += 490_000_000                             # one step of 0.5 s at 100 Hz: the threshold, not a gap
+    g[600:] += 10_000_000                              # a step of 20 ms (one dropped sample): not a gap
+    g[800:] += 500_000_000                             # one step of 0.51 s: a gap
+    m = _times(100, 100_000_000, t0=T0_NS + 5_000_000)
+    m[40:] += 900_000_000                              # one step of 1.0 s at 10 Hz: ten periods, not a gap
+    m[70:] += 1_900_000_000                            # one step of 2.0 s: a gap
+    notes = read_log(_write_raw(tmp_path / "g.mcap", g, m)).notes
+    assert notes["gyro_gap_count"] == 1 and notes["gyro_gaps"][0][1] == pytest.approx(0.51, abs=1e-12)
+    assert notes["mag_gap_count"] == 1 and notes["mag_gaps"][0][1] == pytest.approx(2.0, abs=1e-12)
 
 
 def test_steps_backwards_duplicates_and_invalid_stamps_are_counted(tmp_path):

@@ -575,9 +575,10 @@ def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, mon
 
 
 def test_logs_imports_no_estimator_or_cli():
-    # the shared vocabulary, and the one atomic writer (fusion.atomic: plain file plumbing, no format); not
-    # the package root `fusion`, whose __init__ reaches fusion.api and so logs/ again (an import cycle)
-    allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version"}
+    # the shared vocabulary, the one atomic writer (fusion.atomic: plain file plumbing, no format) and the
+    # one definition of a gap (fusion.gaps, numpy only); not the package root `fusion`, whose __init__
+    # reaches fusion.api and so logs/ again (an import cycle)
+    allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version", "fusion.gaps"}
     for path in (REPO / "logs").glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
@@ -894,14 +895,15 @@ def test_write_to_missing_folder_is_a_log_error(tmp_path, rng):
 def test_info_reports_rates_gaps_and_nans(tmp_path, rng):
     meas = make_measurements(rng, n_gyro=500, full=False)
     keep = np.ones(500, dtype=bool)
-    keep[200:230] = False                                  # a 0.31 s hole in a 100 Hz stream
+    keep[200:230] = False                                  # a 0.31 s hole in a 100 Hz stream: not a gap
+    keep[300:360] = False                                  # a 0.61 s hole: a gap (> 0.5 s and 10 periods)
     gappy = Measurements(meas.gyro_t_ns[keep], meas.omega_body_rad_s[keep], meas.mag_t_ns, meas.b_body_T)
     write_log(tmp_path / "gap.mcap", gappy)
     info = log_info(tmp_path / "gap.mcap")
     json.dumps(info, allow_nan=False)
     imu = info["topics"]["/imu"]
-    assert imu["count"] == 470 and imu["gaps"] == 1 and imu["stamp_source"] == "header"
-    assert imu["largest_gap_s"] == pytest.approx(0.31, abs=1e-9)
+    assert imu["count"] == 410 and imu["gaps"] == 1 and imu["stamp_source"] == "header"
+    assert imu["largest_gap_s"] == pytest.approx(0.61, abs=1e-9)
     assert imu["median_period_s"] == pytest.approx(0.01, abs=1e-12)
     assert info["topics"]["/mag"]["nan_count"] == 3 and info["topics"]["/mag"]["rate_hz"] == pytest.approx(10.0)
     assert info["roles"] == {"gyro": "/imu", "mag": "/mag", "gnss": None}
