@@ -110,10 +110,42 @@ def test_live_session_equals_the_batch_filtered_estimate(scenario, duration_s, k
     config = config_from_profiles(get_gyro_profile("mpu6050"), get_mag_profile("hmc5883l"), 100.0,
                                   frame=default_frame(meas), lag_s=LAG_S, keyframe_dt_s=keyframe_dt_s,
                                   rest_detection=False)
-    rec = live.Recorder(str(tmp_path / "unused.mcap"), estimator, config.frame)
+    rec = live.Recorder(str(tmp_path / "live.mcap"), estimator, config.frame)
     live.LiveSession(live.LogReplay(meas, config.frame), config, live.LiveOptions(speed=None, estimator=estimator),
                      sinks=[rec]).run()
-    _assert_same_estimates(rec.estimate(), _batch_filtered(meas, config, estimator))
+    _assert_same_estimates(read_fused(rec.close()), _batch_filtered(meas, config, estimator))
+
+
+def test_recorder_streams_the_diagnostic_rows_across_chunk_flushes(tmp_path):
+    # the recorder's writer holds at most flush_every updates; every update's diagnostic rows must reach
+    # the file across the flushes, in order, bit for bit (float64 CDR), beside the estimate rows
+    from fusion.types import FusedExtras
+    from logs import schemas as S
+    from logs.mcap_walk import scan_mcap
+    from logs.topics import decode_topic
+    from logs.writer import FusedStreamWriter
+    rng = np.random.default_rng(1)
+    n, mag_sigma_T = 23, 3e-7
+    t = 1_780_272_000_000_000_000 + np.arange(n, dtype=np.int64) * 1_000_000_000
+    q = Rotation.random(n, random_state=2).as_quat()[:, [3, 0, 1, 2]]
+    residual_T, error_rad = rng.normal(0, 3e-7, (n, 3)), rng.normal(0, 1e-3, (n, 3))
+    w = FusedStreamWriter(tmp_path / "r.mcap", "fixed-lag", "eci", flush_every=7)      # flushes at 7, 14, 21
+    for k in range(n):
+        ex = FusedExtras(mag_t_ns=t[k:k + 1] - 50_000_000, mag_residual_body_T=residual_T[k:k + 1],
+                         mag_sigma_T=mag_sigma_T, truth_t_ns=t[k:k + 1], truth_q_ref_body_wxyz=q[k:k + 1],
+                         error_t_ns=t[k:k + 1], error_rotvec_ref_rad=error_rad[k:k + 1])
+        w.append(t[k], q[k], np.full(3, 1e-4), np.eye(3) * 1e-6, np.eye(3) * 1e-10, np.zeros(3), extras=ex)
+    w.close()
+    scan = scan_mcap(tmp_path / "r.mcap")
+    res = decode_topic(scan, S.TOPIC_FUSED_MAG_RESIDUAL, S.MAG_RESIDUAL, "test")
+    np.testing.assert_array_equal(res["stamp_ns"], t - 50_000_000)
+    np.testing.assert_array_equal(res["residual_tesla"], residual_T)
+    np.testing.assert_allclose(res["normalized"], np.linalg.norm(residual_T, axis=1) / mag_sigma_T, rtol=1e-15)
+    err = decode_topic(scan, S.TOPIC_FUSED_ATT_ERROR, S.ATTITUDE_ERROR, "test")
+    np.testing.assert_array_equal(err["rotation_vector_rad"], error_rad)
+    tf = decode_topic(scan, S.TOPIC_TF, scan.topics()[S.TOPIC_TF][0].schema_name, "test")
+    assert sorted(tf["child_frame_id"]).count(S.TRUTH_BODY_FRAME_ID) == n
+    np.testing.assert_array_equal(read_fused(tmp_path / "r.mcap").t_ns, t)
 
 
 def test_estimates_do_not_depend_on_how_the_stream_is_cut():
@@ -154,10 +186,10 @@ def _disturbed_orbit(seed=3):
 
 
 def _live_run(meas, config, tmp_path):
-    rec = live.Recorder(str(tmp_path / "unused.mcap"), "fixed-lag", config.frame)
+    rec = live.Recorder(str(tmp_path / f"live_{config.mag_gate_fraction:g}.mcap"), "fixed-lag", config.frame)
     summary = live.LiveSession(live.LogReplay(meas, config.frame), config,
                                live.LiveOptions(speed=None, estimator="fixed-lag"), sinks=[rec]).run()
-    est = rec.estimate()
+    est = read_fused(rec.close())
     err, _ = attitude_error_ref_rad(est, meas.truth)
     t = (est.t_ns - est.t_ns[0]) * 1e-9
     return summary, est, t, np.degrees(np.linalg.norm(err, axis=1))
@@ -215,25 +247,30 @@ def test_causal_magnitude_gate_warm_up_reopening_and_memory():
     assert CausalMagnitudeGate(0.0).keep(np.arange(3), ref.repeat(3, 0) * 9, ref.repeat(3, 0)).all()   # off
 
 
-def test_orbit_stream_is_the_simulated_orbit_in_continuous_blocks():
+def test_orbit_stream_is_the_simulated_orbit_bit_for_bit():
+    # the stream iterates the generator simulate('orbit') is made of (fusion.simulate.orbit), so two
+    # 30 s blocks are the simulated minute sample for sample (simulate covers [0, 60] inclusive, the
+    # blocks [0, 60)), although simulate joins 60 s blocks: nothing restarts at a block boundary
     stream = live.OrbitStream(seed=3, block_s=30.0)
     blocks = stream.blocks()
     b0, b1 = next(blocks), next(blocks)
     ref = simulate("orbit", duration_s=60.0, seed=3)
-    # stamps on the simulator's grid, blocks back to back
-    np.testing.assert_array_equal(np.concatenate([b0.gyro_t_ns, b1.gyro_t_ns]), ref.gyro_t_ns[:-1])
-    np.testing.assert_array_equal(np.concatenate([b0.mag_t_ns, b1.mag_t_ns]), ref.mag_t_ns[:-1])
-    # same initial conditions, turn-on bias and noise draws: the gyro agrees to within one count
-    lsb = get_gyro_profile("mpu6050").lsb_rad_s
-    omega = np.concatenate([b0.omega_body_rad_s, b1.omega_body_rad_s])
-    assert np.abs(omega - ref.omega_body_rad_s[:-1]).max() <= lsb * 1.001
-    # the block boundary is continuous: truth at the end of block 0 = truth at the start of block 1
-    assert b0.truth_t_ns[-1] == b1.truth_t_ns[0]
-    d = (quat_wxyz_to_rotation(b0.truth_q_ref_body_wxyz[-1]) * quat_wxyz_to_rotation(b1.truth_q_ref_body_wxyz[0]).inv())
-    assert d.magnitude() < 1e-12
-    q_ref = quat_wxyz_to_rotation(ref.truth.q_ref_body_wxyz[:-1])
-    q_blk = quat_wxyz_to_rotation(np.concatenate([b0.truth_q_ref_body_wxyz[:-1], b1.truth_q_ref_body_wxyz[:-1]]))
-    assert (q_blk * q_ref.inv()).magnitude().max() < 1e-8      # rad: block-wise integration vs one run
+
+    def cat(name, drop_end=False):
+        return np.concatenate([getattr(b, name)[:-1] if drop_end else getattr(b, name) for b in (b0, b1)])
+
+    np.testing.assert_array_equal(cat("gyro_t_ns"), ref.gyro_t_ns[:-1])
+    np.testing.assert_array_equal(cat("omega_body_rad_s"), ref.omega_body_rad_s[:-1])
+    np.testing.assert_array_equal(cat("mag_t_ns"), ref.mag_t_ns[:-1])
+    np.testing.assert_array_equal(cat("b_body_T"), ref.b_body_T[:-1])
+    # truth at the magnetometer epochs, plus one sample at each block's end (dropped here)
+    np.testing.assert_array_equal(cat("truth_t_ns", True), ref.truth.attitude_t_ns[:-1])
+    np.testing.assert_array_equal(cat("truth_q_ref_body_wxyz", True), ref.truth.q_ref_body_wxyz[:-1])
+    np.testing.assert_array_equal(cat("truth_bias_body_rad_s", True), ref.truth.gyro_bias_body_rad_s[:-1])
+    # the extra sample at block 0's end is block 1's first truth sample, the same numbers
+    assert b0.truth_t_ns[-1] == b1.truth_t_ns[0] == b0.t_end_ns == b1.t_start_ns
+    np.testing.assert_array_equal(b0.truth_q_ref_body_wxyz[-1], b1.truth_q_ref_body_wxyz[0])
+    np.testing.assert_array_equal(b0.truth_bias_body_rad_s[-1], b1.truth_bias_body_rad_s[0])
 
 
 def test_foxglove_client_sees_the_fused_file_topics_and_the_layout_resolves_on_them():
