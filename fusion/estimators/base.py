@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 from fusion.constants import G0_M_S2
+from fusion.gaps import MIN_GAP_S
 from fusion.errors import ConfigError
 from fusion.units import DEG2RAD
 
@@ -40,7 +41,7 @@ class EstimatorConfig:
                                                                   # yaw (heading only, tilt from gravity: ned/enu + accel)
     hard_iron: bool = False                                       # estimate a constant hard-iron offset state
     hard_iron_prior_sigma_T: float = 10e-6                        # its prior (10 uT: a small satellite's own field)
-    gap_s: float = 0.5                                            # a gyro gap longer than this (and 10 periods)
+    gap_s: float = MIN_GAP_S                                      # a gyro gap longer than this (and 10 periods)
                                                                   # restarts the attitude (never integrated across)
     mag_gate_fraction: float = 0.25                               # drop a sample whose |B| / |B_ref| departs from the
                                                                   # log's median ratio by more (0: no gate)

@@ -25,6 +25,7 @@ import numpy as np
 from factors import gravity, rest
 from fusion import field
 from fusion.constants import G0_M_S2
+from fusion.gaps import gap_threshold_s
 from fusion.errors import EstimationError
 from fusion.estimators import gates
 from fusion.estimators.base import EstimatorConfig
@@ -220,8 +221,9 @@ def keyframe_indices(gyro_t_ns: np.ndarray, omega: np.ndarray, step: int, max_an
 def gyro_gap_threshold_s(config: EstimatorConfig, period_s: float) -> float:
     """The one definition of a gyro gap (graph estimators and MEKF): two consecutive gyro stamps further
     apart than ``config.gap_s`` and than 10 median periods. Nothing is integrated across a gap; the
-    attitude restarts from a new alignment after it."""
-    return max(config.gap_s, 10.0 * period_s)
+    attitude restarts from a new alignment after it. fusion.gaps holds the rule (logs/ and characterize
+    count gaps by it too)."""
+    return gap_threshold_s(period_s, config.gap_s)
 
 
 def with_declination(b_ref_T: np.ndarray, frame: str, declination_deg: float) -> np.ndarray:
