@@ -406,10 +406,10 @@ def test_gaps_are_listed_with_start_and_length(tmp_path):
 
 def test_gap_is_the_estimators_gap_half_a_second_and_ten_periods(tmp_path):
     # one definition (fusion.gaps): the reader's notes count exactly the steps the estimators will not
-    # integrate across (graph.gyro_gap_threshold_s with the default gap_s); at 100 Hz the 0.5 s floor
+    # integrate across (problem.gyro_gap_threshold_s with the default gap_s); at 100 Hz the 0.5 s floor
     # decides, at 10 Hz ten periods (1 s) do
     from fusion.estimators.base import EstimatorConfig
-    from fusion.estimators.graph import gyro_gap_threshold_s
+    from fusion.estimators.problem import gyro_gap_threshold_s
     for period_s in (0.01, 0.1, 0.005):
         assert gap_threshold_s(period_s) == gyro_gap_threshold_s(EstimatorConfig(), period_s)
     g = _times(1000, 10_000_000)
