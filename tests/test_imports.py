@@ -227,16 +227,16 @@ def test_tree_has_no_import_cycle():
 
 
 # The filters written in numpy / numba and what they are built from never load gtsam (issue 15), at import
-# or at any call. Pending: the MEKF and the thesis filter still take their problem (build_problem) and,
-# for the MEKF, its gravity start (align) and gravity windows from fusion/estimators/graph.py and
-# factors/gravity.py, which other branches of this round are splitting; each chain is listed exactly.
+# or at any call. The problem builder (problem.py, stillness.py) and the thesis filter are clean. Pending:
+# the MEKF's gravity windows (factors/gravity.py) and its start (alignment.align: factors.gyro's rotations,
+# factors.priors) still load gtsam through factors/__init__; each chain is listed exactly.
 NO_GTSAM = ("fusion.attitude", "fusion.constants", "fusion.sensors", "fusion.estimators.base",
             "fusion.estimators.mekf_config", "fusion.estimators.mekf_kernels", "fusion.estimators.mekf_numpy",
-            "fusion.estimators.mekf", "fusion.estimators.mekf_bank", "fusion.estimators.thesis_kf")
+            "fusion.estimators.mekf", "fusion.estimators.mekf_bank", "fusion.estimators.thesis_kf",
+            "fusion.estimators.problem", "fusion.estimators.stillness", "fusion.gaps")
 NO_GTSAM_PENDING = {     # module -> what still pulls gtsam in (the failure message prints the chain)
-    "fusion.estimators.mekf": "problem.build_problem; factors.gravity's window and gate helpers",
-    "fusion.estimators.mekf_bank": "alignment.align (the TRIAD start with gravity)",
-    "fusion.estimators.thesis_kf": "problem.build_problem",
+    "fusion.estimators.mekf": "factors.gravity's window and gate helpers; alignment.align",
+    "fusion.estimators.mekf_bank": "alignment.align (the TRIAD start with gravity: factors.gyro, factors.priors)",
 }
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from factors import rest
+from fusion.estimators import stillness
 from fusion.estimators import get_estimator
 from fusion.estimators.dense import dense_estimate
 from fusion.estimators.setup import RunOptions, resolve
@@ -39,10 +40,10 @@ def _runs(rng, n_intervals, **kw):
     test = dict(noise_density_rad_s_sqrt_hz=ND, dt_sample_s=1 / RATE_HZ, g_m_s2=9.81, gate_m_s2=0.3)
     cand = []
     for k in range(n_intervals):
-        d = rest.still_interval(om[200 * k:200 * (k + 1)], acc[200 * k:200 * (k + 1)], mag[50 * k:50 * (k + 1)], **test)
+        d = stillness.still_interval(om[200 * k:200 * (k + 1)], acc[200 * k:200 * (k + 1)], mag[50 * k:50 * (k + 1)], **test)
         if d is not None:
             cand.append((k, d))
-    return rest.still_runs(cand), len(cand)
+    return stillness.still_runs(cand), len(cand)
 
 
 def test_rest_test_accepts_still_and_rejects_slow_turns_and_motion():

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factors import gravity, rest
+from fusion.estimators import stillness
 from fusion import field
 from fusion.constants import G0_M_S2
 from fusion.gaps import gap_threshold_s
@@ -178,7 +178,7 @@ def build_problem(meas: Measurements, config: EstimatorConfig) -> Problem:
 
 
 def rest_intervals(prob: Problem, config: EstimatorConfig, skip=frozenset()) -> frozenset:
-    """Keyframe intervals k -> k+1 that pass factors/rest.py's still test (gyro, accelerometer, field)."""
+    """Keyframe intervals k -> k+1 that pass the still test (fusion/estimators/stillness.py: gyro, accelerometer, field)."""
     cand = []
     dt_sample = float(np.median(np.diff(prob.gyro_t_ns))) * 1e-9
     for k in range(len(prob.kf_t_ns) - 1):
@@ -186,12 +186,12 @@ def rest_intervals(prob: Problem, config: EstimatorConfig, skip=frozenset()) -> 
             continue
         i0, i1 = prob.kf_gyro_idx[k], prob.kf_gyro_idx[k + 1]
         m0, m1 = prob.mag_slices[k + 1], prob.mag_slices[k + 2]
-        dirs = rest.still_interval(prob.omega[i0:i1], prob.accel[i0:i1], prob.b_body_T[m0:m1],
+        dirs = stillness.still_interval(prob.omega[i0:i1], prob.accel[i0:i1], prob.b_body_T[m0:m1],
                                    config.gyro_noise_density_rad_s_sqrt_hz, dt_sample, prob.gravity_m_s2,
                                    config.gravity_gate_m_s2)
         if dirs is not None:
             cand.append((k, dirs))
-    return frozenset(rest.still_runs(cand))
+    return frozenset(stillness.still_runs(cand))
 
 
 def keyframe_indices(gyro_t_ns: np.ndarray, omega: np.ndarray, step: int, max_angle_rad: float) -> np.ndarray:
