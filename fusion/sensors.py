@@ -18,7 +18,6 @@ from dataclasses import dataclass, field, fields
 from typing import Optional
 
 import numpy as np
-from scipy import signal
 
 from fusion.constants import G0_M_S2
 from fusion.errors import ConfigError
@@ -320,11 +319,13 @@ def get_mag_profile(name) -> MagProfile:
 
 def lowpass_design(cutoff_hz: float, order: int, rate_hz: float):
     """Butterworth (b, a) of a low-pass at ``cutoff_hz`` (``order``) sampled at ``rate_hz``."""
+    from scipy import signal      # here, not at import: `fusion --help` reaches this module and must stay light
     return signal.butter(int(order), cutoff_hz, btype="low", fs=rate_hz)
 
 
 def dc_group_delay_s(b, a, rate_hz: float) -> float:
     """A digital filter's group delay at DC, in seconds."""
+    from scipy import signal
     _, gd_samples = signal.group_delay((b, a), w=[1e-9 * rate_hz], fs=rate_hz)
     return float(gd_samples[0]) / rate_hz
 

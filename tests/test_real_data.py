@@ -29,6 +29,10 @@ BROAD = {"02": DATA / "broad" / "02_undisturbed_slow_rotation_B.hdf5",
 PX4 = DATA / "px4"
 ROS2 = DATA / "ros2_mcap"
 KEYFRAME_DT_S = 0.5
+# the generic consumer-MEMS numbers these hand-set configurations were measured with (a bare EstimatorConfig()
+# is the thesis's MPU6050 + HMC5883L, whose 45 ms low-pass delay these sensors do not have)
+GENERIC_MEMS = dict(gyro_delay_s=0.0, gyro_bias_rw_rad_s2_sqrt_hz=2e-5, gyro_bias_prior_sigma_rad_s=np.radians(0.5),
+                    mag_sigma_T=200e-9)
 
 # Measured on these trials (RMSE over the movement samples, heading included, deg). Peers on the same
 # trials: VQF 1.38 / 0.99 online, 1.01 / 0.63 offline; imufusion 1.71 / 1.83; a reference MEKF 2.09 / 1.17.
@@ -113,8 +117,8 @@ def broad(request):
     from logs.importers.broad import read_broad
     trial = read_broad(BROAD[request.param])
     noise = real_sensor_noise(trial.meas, KEYFRAME_DT_S)
-    cfg = EstimatorConfig(frame="enu", declination_deg=0.0, keyframe_dt_s=KEYFRAME_DT_S, mag_model="yaw",
-                          **noise.overrides())
+    cfg = EstimatorConfig(**{**GENERIC_MEMS, **noise.overrides()}, frame="enu", declination_deg=0.0,
+                          keyframe_dt_s=KEYFRAME_DT_S, mag_model="yaw")
     return request.param, trial, cfg
 
 
@@ -218,7 +222,8 @@ def px4_logs(tmp_path_factory):
 
 def _px4_vs_ekf2(px4_logs, name, estimator="batch"):
     imp, meas, ref = px4_logs[name]
-    est = get_estimator(estimator)(meas, EstimatorConfig(frame="ned", keyframe_dt_s=KEYFRAME_DT_S, mag_model="yaw"))
+    est = get_estimator(estimator)(meas, EstimatorConfig(**GENERIC_MEMS, frame="ned",
+                                                                   keyframe_dt_s=KEYFRAME_DT_S, mag_model="yaw"))
     tilt, dh = tilt_heading_deg(est, *ref["attitude"])
     tb, bb = ref["gyro_bias"]
     b_ekf = np.array([np.interp(est.t_ns, tb, bb[:, i]) for i in range(3)]).T

@@ -56,7 +56,8 @@ def test_reference_round_trips_and_is_not_taken_as_sensor_input(log_with_referen
 def test_differences_against_the_reference_follow_from_the_errors_against_truth(log_with_reference):
     path, ref = log_with_reference
     meas = read_log(path)
-    est = get_estimator("batch")(meas, EstimatorConfig(frame=meas.truth.frame))
+    # no gyro delay: the estimate's epochs on the truth's and the reference's own stamps (compared pointwise)
+    est = get_estimator("batch")(meas, EstimatorConfig(frame=meas.truth.frame, gyro_delay_s=0.0))
     d = against_reference(est, meas.reference)
     tilt_r, dh_r, _, in_r = tilt_heading_deg(est, ref.attitude_t_ns, ref.q_ref_body_wxyz, ref.frame)
     tilt_t, dh_t, _, in_t = tilt_heading_deg(est, meas.truth.attitude_t_ns, meas.truth.q_ref_body_wxyz, ref.frame)

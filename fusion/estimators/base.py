@@ -15,17 +15,59 @@ from typing import Callable, Optional
 from fusion.constants import G0_M_S2
 from fusion.gaps import MIN_GAP_S
 from fusion.errors import ConfigError
+from fusion.sensors import HMC5883L, MPU6050, lowpass_delay_s
 from fusion.units import DEG2RAD
+
+def profile_noise(gyro_profile, mag_profile, gyro_rate_hz: float) -> dict:
+    """The noise-model fields of ``EstimatorConfig`` for two sensor profiles at a gyro rate.
+
+    The gyro's low-pass delays the rate it reports (45 ms for the MPU6050's 5 Hz DLPF model): left in,
+    a 4 deg/s tumble puts the gyro chain 0.2 deg behind the magnetometer and the NEES far above 3, so
+    the delay at ``gyro_rate_hz`` is removed from the gyro stamps (``gyro_delay_s``).
+
+    Profiles whose noise is zero (``ideal``) get small positive floors so the graph stays well posed.
+    """
+    return dict(
+        # + half a sample: each sample is held over the interval around its stamp (midpoint rule), not the
+        # one after it; at the thesis's 20 Hz and a 24 deg/s turn the start-of-interval hold is 0.6 deg late
+        gyro_delay_s=lowpass_delay_s(gyro_profile, gyro_rate_hz) + 0.5 / gyro_rate_hz,
+        gyro_noise_density_rad_s_sqrt_hz=max(gyro_profile.noise_density_rad_s_sqrt_hz, 1e-7),
+        gyro_bias_rw_rad_s2_sqrt_hz=max(gyro_profile.bias_rw_rad_s2_sqrt_hz, 1e-9),
+        gyro_bias_prior_sigma_rad_s=max(gyro_profile.bias_prior_sigma_rad_s, 1e-6),
+        # quantisation adds LSB^2/12 to the white noise variance
+        mag_sigma_T=max(math.sqrt(mag_profile.noise_sigma_T**2 +
+                                  (mag_profile.lsb_T**2 / 12.0 if mag_profile.quantize else 0.0)), 1e-9),
+    )
+
+
+# A bare EstimatorConfig() is the thesis's sensors (MPU6050 + HMC5883L) at 100 Hz exactly as `fusion run`
+# configures a log that names them: its noise fields left None are filled from the same profiles through the
+# same function, not from numbers of its own (a log that names no sensor gets fusion.estimators.setup's
+# numbers instead). Filled when a config is made, not at import: the low-pass delay needs scipy.signal,
+# which `fusion --help` must not load.
+THESIS_SENSORS = (MPU6050, HMC5883L, 100.0)
+_THESIS_NOISE: dict = {}
+NOISE_FIELDS = ("gyro_noise_density_rad_s_sqrt_hz", "gyro_bias_rw_rad_s2_sqrt_hz", "gyro_bias_prior_sigma_rad_s",
+                "mag_sigma_T", "gyro_delay_s")
+
+
+def thesis_noise() -> dict:
+    if not _THESIS_NOISE:
+        _THESIS_NOISE.update(profile_noise(*THESIS_SENSORS))
+    return _THESIS_NOISE
+
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Noise model and solver settings. Every field is SI with its unit in the name."""
+    """Noise model and solver settings. Every field is SI with its unit in the name. The noise fields left
+    None are the thesis's sensors at 100 Hz (``THESIS_SENSORS`` through ``profile_noise``, as
+    ``config_from_profiles`` gives them); ``fusion.estimators.setup.resolve`` is what a log gets."""
 
-    gyro_noise_density_rad_s_sqrt_hz: float = 0.005 * DEG2RAD     # MPU6050 datasheet 0.005 deg/s/sqrt(Hz)
-    gyro_bias_rw_rad_s2_sqrt_hz: float = 2e-5                     # rate random walk density
-    gyro_bias_prior_sigma_rad_s: float = 0.5 * DEG2RAD            # turn-on bias spread (honest ignorance)
-    mag_sigma_T: float = 200e-9                                   # per-sample white noise (HMC5883L ~2 mG)
-    gyro_delay_s: float = 0.0                                     # gyro output lag (low-pass), removed from stamps
+    gyro_noise_density_rad_s_sqrt_hz: Optional[float] = None        # None: the MPU6050's (THESIS_SENSORS)
+    gyro_bias_rw_rad_s2_sqrt_hz: Optional[float] = None             # rate random walk; None: the MPU6050's
+    gyro_bias_prior_sigma_rad_s: Optional[float] = None             # turn-on spread; None: the MPU6050's
+    mag_sigma_T: Optional[float] = None                             # white noise; None: the HMC5883L's
+    gyro_delay_s: Optional[float] = None                            # gyro output lag (low-pass + half a sample); None: MPU6050 at 100 Hz
     frame: str = "eci"                                            # reference frame: eci | ned | enu
     keyframe_dt_s: float = 1.0                                    # keyframe spacing (the time cap)
     keyframe_max_angle_rad: float = 0.0                           # also a keyframe when the gyro turned this far (0: off)
@@ -75,6 +117,9 @@ class EstimatorConfig:
                                                                   # frame, tesla) instead of IGRF's (fusion.estimators.setup)
 
     def __post_init__(self):
+        for name, value in thesis_noise().items() if any(getattr(self, n) is None for n in NOISE_FIELDS) else ():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         positive = ("gyro_noise_density_rad_s_sqrt_hz", "gyro_bias_rw_rad_s2_sqrt_hz",
                     "gyro_bias_prior_sigma_rad_s", "mag_sigma_T", "keyframe_dt_s", "lag_s",
                     "attitude_prior_sigma_rad", "weak_axis_prior_sigma_rad")
@@ -121,26 +166,8 @@ class EstimatorConfig:
 
 
 def config_from_profiles(gyro_profile, mag_profile, gyro_rate_hz: float = 100.0, **overrides) -> EstimatorConfig:
-    """Noise model from the sensor profiles (fusion.sensors) plus overrides.
-
-    The gyro's low-pass delays the rate it reports (45 ms for the MPU6050's 5 Hz DLPF model): left in,
-    a 4 deg/s tumble puts the gyro chain 0.2 deg behind the magnetometer and the NEES far above 3, so
-    the delay at ``gyro_rate_hz`` is removed from the gyro stamps (``gyro_delay_s``).
-
-    Profiles whose noise is zero (``ideal``) get small positive floors so the graph stays well posed.
-    """
-    from fusion.sensors import lowpass_delay_s
-    kw = dict(
-        # + half a sample: each sample is held over the interval around its stamp (midpoint rule), not the
-        # one after it; at the thesis's 20 Hz and a 24 deg/s turn the start-of-interval hold is 0.6 deg late
-        gyro_delay_s=lowpass_delay_s(gyro_profile, gyro_rate_hz) + 0.5 / gyro_rate_hz,
-        gyro_noise_density_rad_s_sqrt_hz=max(gyro_profile.noise_density_rad_s_sqrt_hz, 1e-7),
-        gyro_bias_rw_rad_s2_sqrt_hz=max(gyro_profile.bias_rw_rad_s2_sqrt_hz, 1e-9),
-        gyro_bias_prior_sigma_rad_s=max(gyro_profile.bias_prior_sigma_rad_s, 1e-6),
-        # quantisation adds LSB^2/12 to the white noise variance
-        mag_sigma_T=max(math.sqrt(mag_profile.noise_sigma_T**2 +
-                                  (mag_profile.lsb_T**2 / 12.0 if mag_profile.quantize else 0.0)), 1e-9),
-    )
+    """Noise model from the sensor profiles (fusion.sensors, ``profile_noise``) plus overrides."""
+    kw = profile_noise(gyro_profile, mag_profile, gyro_rate_hz)
     kw.update(overrides)
     return EstimatorConfig(**kw)
 

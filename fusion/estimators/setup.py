@@ -29,6 +29,10 @@ from fusion.estimators import noise_id
 from fusion.estimators.base import EstimatorConfig, config_from_profiles
 from fusion.types import Measurements
 
+# the defaults of a sensor we do not know, where the log is too short to tell (each printed as "default")
+UNKNOWN_GYRO_DENSITY_RAD_S_SQRT_HZ = math.radians(0.005)   # a consumer MEMS gyro (MPU6050 / BMI160 class)
+UNKNOWN_BIAS_RW_RAD_S2_SQRT_HZ = 2e-5                      # a consumer MEMS gyro's rate random walk
+UNKNOWN_MAG_SIGMA_T = 200e-9                               # a consumer magnetometer (HMC5883L / AK09911 class)
 UNKNOWN_BIAS_PRIOR_RAD_S = math.radians(3.0)   # consumer MEMS datasheets: zero-rate offset up to +-5 deg/s (a phone: 4)
 UNKNOWN_BIAS_PRIOR_SOURCE = ("default: an unknown MEMS gyro's turn-on spread (datasheets: zero-rate offset up to "
                              "+-5 deg/s)")
@@ -170,7 +174,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         elif (est_g := noise_id.white_noise(meas.gyro_t_ns, meas.omega_body_rad_s, correlated=True)) is not None:
             gyro_nd, gyro_src = est_g.value, f"estimated from this log ({est_g.method}, {est_g.windows} windows)"
         else:
-            gyro_nd, gyro_src = base.gyro_noise_density_rad_s_sqrt_hz, "default (the log is too short to estimate it)"
+            gyro_nd, gyro_src = UNKNOWN_GYRO_DENSITY_RAD_S_SQRT_HZ, "default (the log is too short to estimate it)"
     else:
         gyro_nd = gp.noise_density_rad_s_sqrt_hz
         gyro_src = f"noise file {options.noise_file}" if nm is not None else src
@@ -181,7 +185,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         rw, prior = gp.bias_rw_rad_s2_sqrt_hz, gp.bias_prior_sigma_rad_s
         rw_src = prior_src = f"noise file {options.noise_file}" if nm is not None else src
     else:
-        rw, rw_src = base.gyro_bias_rw_rad_s2_sqrt_hz, "default: a consumer MEMS gyro's rate random walk"
+        rw, rw_src = UNKNOWN_BIAS_RW_RAD_S2_SQRT_HZ, "default: a consumer MEMS gyro's rate random walk"
     if gyro_name is None:                         # a noise file carries no turn-on spread either
         prior, prior_src = UNKNOWN_BIAS_PRIOR_RAD_S, UNKNOWN_BIAS_PRIOR_SOURCE
     rows.append(ModelNumber("gyro_bias_random_walk", max(rw, 1e-9), "rad/s^2/sqrt(Hz)", rw_src))
@@ -223,12 +227,12 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         est_m = noise_id.white_noise(meas.mag_t_ns[finite], meas.b_body_T[finite], correlated=False)
         white = est_m.value if est_m is not None else 0.0
         white_src = f"estimated from this log ({est_m.method}, {est_m.windows} windows)" if est_m is not None else (
-            f"default: {base.mag_sigma_T * 1e9:.0f} nT (too few samples to estimate it: {int(finite.sum())} of "
+            f"default: {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT (too few samples to estimate it: {int(finite.sum())} of "
             f"{4 * noise_id.MIN_WINDOW_SAMPLES} needed)")
         if est_m is None:
-            white = base.mag_sigma_T
+            white = UNKNOWN_MAG_SIGMA_T
             warns.append(f"{meas.source}: {int(finite.sum())} magnetometer samples are too few to estimate their noise; "
-                         f"the default {base.mag_sigma_T * 1e9:.0f} nT is used (--mag PROFILE or --noise NOISE.yaml to "
+                         f"the default {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT is used (--mag PROFILE or --noise NOISE.yaml to "
                          f"give it)")
         if nm is not None and nm.mag_noise_sigma_T is not None:
             white = nm.mag_noise_sigma_T
