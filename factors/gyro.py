@@ -61,11 +61,22 @@ def exp_jr(v, R, Jr):
 
 
 @maybe_njit
-def _mul3(A, B, out):
+def mul3(A, B, out):
     """out = A B for 3x3 (explicit loops: numba's ``@`` calls BLAS per product, 20x slower at this size)."""
     for r in range(3):
         for c in range(3):
             out[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+
+
+@maybe_njit
+def propagate_cov(inc, cov, q_psd, h, T):
+    """One sample of GTSAM's preintegrated rotation covariance: cov <- inc^T cov inc + Q h (T: 3x3 scratch)."""
+    for r in range(3):                    # T = inc^T cov
+        for c in range(3):
+            T[r, c] = inc[0, r] * cov[0, c] + inc[1, r] * cov[1, c] + inc[2, r] * cov[2, c]
+    for r in range(3):                    # cov = T inc + Q h
+        for c in range(3):
+            cov[r, c] = T[r, 0] * inc[0, c] + T[r, 1] * inc[1, c] + T[r, 2] * inc[2, c] + q_psd[r, c] * h
 
 
 @maybe_njit
@@ -89,13 +100,8 @@ def _preintegrate(omega, dt, bias_hat, q_psd):
             for c in range(3):
                 T[r, c] = inc[0, r] * D[0, c] + inc[1, r] * D[1, c] + inc[2, r] * D[2, c] - Jr[r, c] * h
         D[:, :] = T
-        for r in range(3):                    # T = inc^T cov
-            for c in range(3):
-                T[r, c] = inc[0, r] * cov[0, c] + inc[1, r] * cov[1, c] + inc[2, r] * cov[2, c]
-        for r in range(3):                    # cov = T inc + Q h
-            for c in range(3):
-                cov[r, c] = T[r, 0] * inc[0, c] + T[r, 1] * inc[1, c] + T[r, 2] * inc[2, c] + q_psd[r, c] * h
-        _mul3(dR, inc, T)
+        propagate_cov(inc, cov, q_psd, h, T)
+        mul3(dR, inc, T)
         dR[:, :] = T
         t_sum += h
     return dR, D, cov, t_sum
@@ -117,14 +123,14 @@ def _partial(omega, dt, bias_hat, idx, frac_s):
         for r in range(3):
             theta[r] = (omega[k, r] - bias_hat[r]) * dt[k]
         exp_jr(theta, inc, Jr)
-        _mul3(cum[k], inc, cum[k + 1])
+        mul3(cum[k], inc, cum[k + 1])
     out = np.empty((idx.shape[0], 3, 3))
     for q in range(idx.shape[0]):
         i = idx[q]
         for r in range(3):
             theta[r] = (omega[i, r] - bias_hat[r]) * frac_s[q]
         exp_jr(theta, inc, Jr)
-        _mul3(cum[i], inc, out[q])
+        mul3(cum[i], inc, out[q])
     return out
 
 

@@ -42,7 +42,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from factors.gyro import exp_jr
+from factors.gyro import mul3, exp_jr, propagate_cov
 from fusion.estimators.jit import maybe_njit
 
 CALIB_DIM = 10
@@ -117,15 +117,8 @@ def _accumulate(omega, dt, bias_hat, A_hat, q_psd):
                 T[r, c] = (inc[0, r] * D[0, c] + inc[1, r] * D[1, c] + inc[2, r] * D[2, c]
                            + h * (Jr[r, 0] * G[0, c] + Jr[r, 1] * G[1, c] + Jr[r, 2] * G[2, c]))
         D[:, :] = T
-        for r in range(3):                    # T3 = inc^T cov
-            for c in range(3):
-                T3[r, c] = inc[0, r] * cov[0, c] + inc[1, r] * cov[1, c] + inc[2, r] * cov[2, c]
-        for r in range(3):                    # cov = T3 inc + Q dt
-            for c in range(3):
-                cov[r, c] = T3[r, 0] * inc[0, c] + T3[r, 1] * inc[1, c] + T3[r, 2] * inc[2, c] + q_psd[r, c] * h
-        for r in range(3):                    # dR = dR inc
-            for c in range(3):
-                T3[r, c] = dR[r, 0] * inc[0, c] + dR[r, 1] * inc[1, c] + dR[r, 2] * inc[2, c]
+        propagate_cov(inc, cov, q_psd, h, T3)
+        mul3(dR, inc, T3)                    # dR = dR inc
         dR[:, :] = T3
     return dR, D[:, :3].copy(), D[:, 3:].copy(), cov
 
