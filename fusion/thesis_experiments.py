@@ -7,8 +7,8 @@ magnetometer) and its 50 ms sampling (gyro and magnetometer at 20 Hz), each numb
 beside the physical bound for those sensors.
 
 Experiments (``run_thesis``), all on the simulator's ``lab-static`` / ``lab-turn`` scenarios, frame
-'ned', noise model from ``config_from_profiles`` (the tool's defaults; on the 20 s turn a keyframe at
-every gyro sample so the heading error has one point per 50 ms):
+'ned', noise model from ``fusion.estimators.setup.resolve`` (what ``fusion run`` gives a log naming these
+sensors; on the 20 s turn a keyframe at every gyro sample so the heading error has one point per 50 ms):
 
 1. **90 s static record** (thesis figures 5.29-5.31): the first 90 s of the static record, the three
    gyro axes in deg/s against time; per-axis mean and std.
@@ -198,7 +198,7 @@ def _residual_drift(est, meas, u_body: np.ndarray) -> dict:
 
 
 def _static_experiments(seed: int, drift_s: float, progress) -> tuple[dict, dict]:
-    from fusion.estimators.base import config_from_profiles
+    from fusion.estimators.setup import RunOptions, resolve
     from fusion.estimators.registry import get_estimator
     from fusion.field import reference_field_T
     from fusion.sensors import get_gyro_profile, get_mag_profile
@@ -235,7 +235,7 @@ def _static_experiments(seed: int, drift_s: float, progress) -> tuple[dict, dict
     }
 
     # 3. the drift after compensation
-    cfg = config_from_profiles(gp, mp, GYRO_RATE_HZ, frame="ned")
+    cfg = resolve(meas, RunOptions(frame="ned")).config     # what `fusion run --frame ned` gives this log
     b_body = np.nanmean(meas.b_body_T, axis=0)
     u_body = b_body / np.linalg.norm(b_body)
     f_body = np.nanmean(meas.accel_body_m_s2, axis=0)
@@ -316,7 +316,7 @@ def _static_experiments(seed: int, drift_s: float, progress) -> tuple[dict, dict
 
 
 def _turn_experiments(seed: int, progress) -> tuple[dict, dict]:
-    from fusion.estimators.base import config_from_profiles
+    from fusion.estimators.setup import RunOptions, resolve
     from fusion.estimators.registry import get_estimator
     from fusion.field import reference_field_T
     from fusion.frames import quat_wxyz_to_rotation
@@ -332,7 +332,7 @@ def _turn_experiments(seed: int, progress) -> tuple[dict, dict]:
     t0 = int(meas.gyro_t_ns[0])
     T_s = (int(truth.attitude_t_ns[-1]) - int(truth.attitude_t_ns[0])) * 1e-9
     period_s = 1.0 / GYRO_RATE_HZ
-    cfg = config_from_profiles(gp, mp, GYRO_RATE_HZ, frame="ned", keyframe_dt_s=period_s)
+    cfg = resolve(meas, RunOptions(frame="ned", keyframe_dt_s=period_s)).config
     variants = {"start_hold": cfg.replace(gyro_delay_s=cfg.gyro_delay_s - 0.5 * period_s), "default": cfg}
     R_true = quat_wxyz_to_rotation(truth.q_ref_body_wxyz)
 
