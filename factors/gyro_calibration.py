@@ -42,7 +42,8 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from factors.gyro import mul3, exp_jr, propagate_cov
+from factors.gyro import propagate_cov
+from fusion.estimators.rotations import exp_jr, mul3
 from fusion.estimators.jit import maybe_njit
 
 CALIB_DIM = 10

@@ -5,7 +5,7 @@ partial rotation that carries each sample to its keyframe.
 Keyframe attitudes live on the gyro's clock (the keyframes are gyro sample times). With the gyro's stamps
 lagging the magnetometer's by dt (positive: a gyro low-pass delay not yet removed by ``gyro_delay_s``), the
 magnetometer sample stamped t_m saw the attitude at gyro stamp q = t_m + dt. It is carried into keyframe
-j's body frame by the gyro's partial rotation (the convention of factors/gyro.py ``partial_rotations``)::
+j's body frame by the gyro's partial rotation (the convention of ``fusion.estimators.rotations.partial_rotations``)::
 
     moved = P(q)^T b_meas,    P(q) = R(q)^T R_j = Exp(omega_c,a (t_a+1 - q)) prod_{k>a} Exp(theta_k)
 
@@ -33,7 +33,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from factors.gyro import exp_jr
+from fusion.estimators.rotations import exp_jr
 from factors.gyro_calibration import I_TIME_OFFSET, calib_vector, correction_matrix, rate_map
 from fusion.estimators.jit import maybe_njit
 

@@ -7,7 +7,7 @@ pre-whitened, see ``field_factors``)::
     b_meas_body(t) = R_ref_body(t)^T b_ref(t) + h_body + v,     v ~ N(0, sigma^2 I)
 
 A sample at time t inside keyframe interval [t_k, t_k+1) is moved into keyframe k's body frame with the
-gyro's partial rotation DeltaR = R_ref_body(t_k)^T R_ref_body(t) (factors/gyro.py ``partial_rotations``):
+gyro's partial rotation DeltaR = R_ref_body(t_k)^T R_ref_body(t) (``fusion.estimators.rotations.partial_rotations``):
 
     DeltaR b_meas_body(t) = R_ref_body(t_k)^T b_ref(t) + DeltaR h_body + DeltaR v
 

@@ -29,6 +29,7 @@ from fusion.frames import quat_wxyz_to_rotation
 from fusion.metrics import accuracy
 from fusion.simulate.scenarios import simulate
 from factors import gyro
+from fusion.estimators import rotations
 
 DURATION_S = 600.0        # 10 min: the first quarter (bias not yet settled in the filter) is 1/4 of the RMS
 
@@ -82,7 +83,7 @@ def test_batch_equals_smoothed_isam2_with_the_named_profile():
 
 def test_bias_point_error_bounds_the_turn_of_a_moved_sample():
     """bias_point_error_rad is the largest turn a bias-point error gives a magnetometer sample moved to
-    its keyframe: checked against factors/gyro.partial_rotations on a tumbling interval."""
+    its keyframe: checked against fusion.estimators.rotations.partial_rotations on a tumbling interval."""
     rng = np.random.default_rng(7)
     t_ns = np.arange(0, 100) * 10_000_000                          # 100 Hz over one 1 s keyframe interval
     omega = np.radians([3.0, -2.0, 1.0]) + rng.normal(0, 1e-3, (100, 3))
@@ -91,7 +92,7 @@ def test_bias_point_error_bounds_the_turn_of_a_moved_sample():
     end = 1_000_000_000
     turn = []
     for b in (b1, b2):
-        dR = gyro.partial_rotations(omega, t_ns, end, np.append(q, end), b)
+        dR = rotations.partial_rotations(omega, t_ns, end, np.append(q, end), b)
         turn.append(np.einsum("ji,njk->nik", dR[-1], dR[:-1]))     # sample -> keyframe, as graph.py moves it
     ang = Rotation.from_matrix(np.einsum("nji,njk->nik", turn[0], turn[1])).magnitude()
     bound = bias_point_error_rad(np.array([0, end]), np.array([0]), b2[None], b1[None])[0]

@@ -14,6 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factors import R, gravity, mag_heading
+from fusion.estimators import gravity_windows
 from fusion.calibrate import (apply_mag_calibration, calibration_from_dict, fit_mag_calibration,
                               load_mag_calibration, real_sensor_noise)
 from fusion.errors import ConfigError, EstimationError
@@ -115,7 +116,7 @@ def _values(Rm):
 @pytest.mark.parametrize("frame", ["ned", "enu"])
 def test_gravity_factor_zero_at_truth_and_jacobian(frame):
     Rm = Rotation.from_rotvec([0.3, -0.5, 1.2]).as_matrix()
-    up = gravity.up_ref(frame)
+    up = gravity_windows.up_ref(frame)
     f_body = Rm.T @ up * 9.81                   # at rest: f = R^T (-g_ref), g_ref points down
     fac = gravity.gravity_factor(R(0), f_body, up, math.radians(1.0))
     vals = _values(Rm)
@@ -140,7 +141,7 @@ def test_mag_heading_factor_zero_at_truth_and_jacobian(frame):
     np.testing.assert_allclose(analytic_whitened_jacobian(fac, vals), numerical_whitened_jacobian(fac, vals),
                                atol=1e-4)
     # a heading offset of 3 deg about the vertical shows up as -3 deg... of error sign convention: yaw - psi_ref
-    up = gravity.up_ref(frame)
+    up = gravity_windows.up_ref(frame)
     turned = _values(Rotation.from_rotvec(-up * math.radians(3.0) if frame == "ned" else up * math.radians(3.0)).as_matrix() @ Rm)
     e = fac.unwhitenedError(turned)[0]
     assert abs(abs(math.degrees(e)) - 3.0) < 1e-6
@@ -148,10 +149,10 @@ def test_mag_heading_factor_zero_at_truth_and_jacobian(frame):
 
 def test_gravity_gate():
     g = 9.81
-    assert gravity.passes_gate(np.array([0.0, 0.0, g + 0.1]), 0.1, g, 0.3, 1.7)
-    assert not gravity.passes_gate(np.array([0.0, 0.0, g + 0.5]), 0.1, g, 0.3, 1.7)
-    assert not gravity.passes_gate(np.zeros(3), 0.1, g, 0.3, 1.7)           # free fall
-    assert not gravity.passes_gate(np.array([0.0, 0.0, g]), 2.0, g, 0.3, 1.7)  # spinning
+    assert gravity_windows.passes_gate(np.array([0.0, 0.0, g + 0.1]), 0.1, g, 0.3, 1.7)
+    assert not gravity_windows.passes_gate(np.array([0.0, 0.0, g + 0.5]), 0.1, g, 0.3, 1.7)
+    assert not gravity_windows.passes_gate(np.zeros(3), 0.1, g, 0.3, 1.7)           # free fall
+    assert not gravity_windows.passes_gate(np.array([0.0, 0.0, g]), 2.0, g, 0.3, 1.7)  # spinning
 
 
 # ----------------------------------------------------------------------------- declination and the estimators

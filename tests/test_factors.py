@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from factors import B, R, H
 from factors import bias_random_walk, gyro, heading, magnetometer, priors
 from tests.factor_check import analytic_whitened_jacobian, numerical_whitened_jacobian
+from fusion.estimators import rotations
 
 B_REF_NED_T = np.array([22653.3, -1956.8, 44202.5]) * 1e-9   # NOAA field used in GTSAM testMagFactor
 ND = 8.7e-5          # rad/s/sqrt(Hz): MPU6050 0.005 deg/s/sqrt(Hz)
@@ -51,7 +52,7 @@ def test_partial_rotations_match_sample_by_sample_integration():
     omega = 0.1 * RNG.standard_normal((100, 3))
     b_hat = np.array([0.01, 0.0, -0.02])
     q = np.array([0, 5_000_000, 500_000_000, 995_000_000, 1_000_000_000], dtype=np.int64)
-    got = gyro.partial_rotations(omega, t_ns, 1_000_000_000, q, b_hat)
+    got = rotations.partial_rotations(omega, t_ns, 1_000_000_000, q, b_hat)
     for tq, Rq in zip(q, got):
         Rm = np.eye(3)
         for t, w in zip(t_ns, omega):

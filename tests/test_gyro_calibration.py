@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from factors import B, R, gyro, magnetometer
 from factors import gyro_calibration as gc
 from factors import mag_time_offset as mto
+from fusion.estimators import rotations
 
 ND = 1e-4                  # rad/s/sqrt(Hz), a MEMS gyro (0.006 deg/s/sqrt(Hz))
 DT_S = 0.01                # 100 Hz gyro
@@ -240,7 +241,7 @@ def test_carried_samples_match_partial_rotations_and_their_derivatives():
     moved, d_dt, d_bm = mto.moved_samples(w, t_ns, end, mag_t, b_meas, b_hat, c_hat)
     # the same rotations as GraphBuilder.add_mag_factors (factors/gyro.py), calibrated rate, shifted stamps
     q = np.append(mag_t + 12_300_000, end)
-    dR = gyro.partial_rotations(w @ gc.correction_matrix(c_hat).T, t_ns, end, q, b_hat)
+    dR = rotations.partial_rotations(w @ gc.correction_matrix(c_hat).T, t_ns, end, q, b_hat)
     ref = np.einsum("ji,njk,nk->ni", dR[-1], dR[:-1], b_meas)
     np.testing.assert_allclose(moved, ref, atol=1e-12 * 3e-5)        # rounding of ~100 products
     # derivatives against re-carrying about perturbed points (eps = 1e-5): the central-difference

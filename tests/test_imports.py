@@ -227,17 +227,13 @@ def test_tree_has_no_import_cycle():
 
 
 # The filters written in numpy / numba and what they are built from never load gtsam (issue 15), at import
-# or at any call. The problem builder (problem.py, stillness.py) and the thesis filter are clean. Pending:
-# the MEKF's gravity windows (factors/gravity.py) and its start (alignment.align: factors.gyro's rotations,
-# factors.priors) still load gtsam through factors/__init__; each chain is listed exactly.
-NO_GTSAM = ("fusion.attitude", "fusion.constants", "fusion.sensors", "fusion.estimators.base",
+# or at any call: the MEKF, the thesis filter, their problem, alignment, rotations and gravity windows.
+NO_GTSAM = ("fusion.attitude", "fusion.constants", "fusion.sensors", "fusion.gaps", "fusion.estimators.base",
             "fusion.estimators.mekf_config", "fusion.estimators.mekf_kernels", "fusion.estimators.mekf_numpy",
             "fusion.estimators.mekf", "fusion.estimators.mekf_bank", "fusion.estimators.thesis_kf",
-            "fusion.estimators.problem", "fusion.estimators.stillness", "fusion.gaps")
-NO_GTSAM_PENDING = {     # module -> what still pulls gtsam in (the failure message prints the chain)
-    "fusion.estimators.mekf": "factors.gravity's window and gate helpers; alignment.align",
-    "fusion.estimators.mekf_bank": "alignment.align (the TRIAD start with gravity: factors.gyro, factors.priors)",
-}
+            "fusion.estimators.problem", "fusion.estimators.stillness", "fusion.estimators.alignment",
+            "fusion.estimators.rotations", "fusion.estimators.gravity_windows", "fusion.estimators.bias_init")
+NO_GTSAM_PENDING: dict = {}     # module -> what still pulls gtsam in (listed exactly; empty: none)
 
 
 def test_numpy_filters_never_import_gtsam():

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factors import gyro, priors
-from fusion import frames
+from fusion import attitude, frames
+from fusion.estimators import rotations
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.problem import Problem
 from fusion.types import Measurements
@@ -47,7 +47,7 @@ def align_accel_end(gyro_t_ns: np.ndarray, i0: int, complete: bool):
 def align_specific_force(gyro_t_ns, omega, accel, i0: int, i1: int) -> np.ndarray:
     """The mean specific force over gyro samples [i0, i1) (a stride of a walk: its accelerations average
     out), each sample carried into sample i0's body frame by the gyro (bias unknown: zero)."""
-    dR = gyro.partial_rotations(omega[i0:i1], gyro_t_ns[i0:i1], int(gyro_t_ns[i1]), gyro_t_ns[i0:i1], np.zeros(3))
+    dR = rotations.partial_rotations(omega[i0:i1], gyro_t_ns[i0:i1], int(gyro_t_ns[i1]), gyro_t_ns[i0:i1], np.zeros(3))
     with np.errstate(all="ignore"):
         return np.nanmean(np.einsum("nij,nj->ni", dR, accel[i0:i1]), axis=0)
 
@@ -74,7 +74,7 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
         g = np.linalg.norm(acc)
         if np.isfinite(g) and abs(g - 9.8) < 0.5:
             up_ref = frames.R_ned_ref(cfg.frame).T @ np.array([0.0, 0.0, -1.0])
-            Rb = priors.triad(up_ref, acc, prob.b_ref_T[m0:m0 + n0].mean(axis=0),
+            Rb = attitude.triad(up_ref, acc, prob.b_ref_T[m0:m0 + n0].mean(axis=0),
                               prob.b_body_T[m0:m0 + n0].mean(axis=0))
             s = math.radians(2.0)   # an accelerometer tilt is good to ~1 deg at rest; heading from the compass
             return Alignment(Rb, np.eye(3) * s**2 * 4, "triad-gravity-mag", 0.0, 0.0, None)
@@ -97,15 +97,15 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
     carry_bias = np.zeros(3) if cfg.align_bias_rad_s is None else np.asarray(cfg.align_bias_rad_s, dtype=float)
     i_end = np.searchsorted(prob.gyro_t_ns, prob.mag_t_ns[sel[-1]], side="right")
     i_end = min(max(i_end, i0 + 2), len(prob.gyro_t_ns) - 1)
-    dR = gyro.partial_rotations(prob.omega[i0:i_end], prob.gyro_t_ns[i0:i_end], int(prob.gyro_t_ns[i_end]),
+    dR = rotations.partial_rotations(prob.omega[i0:i_end], prob.gyro_t_ns[i0:i_end], int(prob.gyro_t_ns[i_end]),
                                 np.maximum(prob.mag_t_ns[sel], prob.gyro_t_ns[i0]), carry_bias)
     b0 = np.einsum("nij,nj->ni", dR, prob.b_body_T[sel])
     window_s = (prob.mag_t_ns[sel[-1]] - prob.mag_t_ns[sel[0]]) * 1e-9
     if sweep < 3.0:
-        Rb = priors.align_single_vector(prob.b_ref_T[sel].mean(axis=0), b0.mean(axis=0))
+        Rb = attitude.align_single_vector(prob.b_ref_T[sel].mean(axis=0), b0.mean(axis=0))
         axis = prob.b_ref_T[sel].mean(axis=0)
         axis = axis / np.linalg.norm(axis)
-        cov = priors.weak_axis_covariance(axis, cfg.weak_axis_prior_sigma_rad, cfg.attitude_prior_sigma_rad)
+        cov = attitude.weak_axis_covariance(axis, cfg.weak_axis_prior_sigma_rad, cfg.attitude_prior_sigma_rad)
         return Alignment(Rb, cov, "single-vector", window_s, sweep, axis)
-    Rw, _ = priors.wahba_svd(prob.b_ref_T[sel], b0)
+    Rw, _ = attitude.wahba_svd(prob.b_ref_T[sel], b0)
     return Alignment(Rw, np.eye(3) * cfg.attitude_prior_sigma_rad**2, "wahba-gyro-window", window_s, sweep, None)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factors.gyro import partial_rotations
+from fusion.estimators.rotations import partial_rotations
 
 LAGS_S = (1.0, 3.0, 10.0, 30.0)
 ITERATIONS_PER_LAG = 3

@@ -36,7 +36,8 @@ from scipy.spatial.transform import Rotation
 from factors import B, H, R
 from factors import bias_random_walk, gravity, gyro, heading, mag_heading, magnetometer, priors, rest
 from fusion import frames
-from fusion.estimators import gates
+from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
+from fusion.estimators import gates, gravity_windows, rotations
 from fusion.estimators.alignment import Alignment, align
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.problem import Problem
@@ -64,7 +65,7 @@ class GraphBuilder:
         self.params = gyro.rotation_params(config.gyro_noise_density_rad_s_sqrt_hz)
         gyro.warm_up()               # the compiled kernels loaded now, not in the first update
         self.use_gravity = "gravity_used" in prob.counts
-        self.up_ref = gravity.up_ref(config.frame) if self.use_gravity else None
+        self.up_ref = gravity_windows.up_ref(config.frame) if self.use_gravity else None
         self.meas = None
         self.resets: dict = {}       # gap interval k -> the Alignment that restarts R(k+1)
         self.predicted = None        # (R_ref_body(k), P_ref(k)) of the newest estimate, set by incremental solvers
@@ -132,11 +133,11 @@ class GraphBuilder:
         when it passes the low-dynamics gate (factors/gravity.py)."""
         p, cfg = self.prob, self.config
         i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
-        f, rate, n, spread = gravity.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        f, rate, n, spread = gravity_windows.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
         if n == 0:
             p.counts["gravity_no_accel"] += 1
-        elif gravity.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
-            rest = gravity.is_rest(spread, rate, gravity.REST_SPREAD_M_S2, gravity.REST_RATE_RAD_S)
+        elif gravity_windows.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
+            rest = gravity_windows.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
             sigma = cfg.gravity_rest_sigma_rad if rest else cfg.gravity_sigma_rad
             graph.add(gravity.gravity_factor(R(j), f, self.up_ref, sigma))
             p.counts["gravity_used"] += 1
@@ -178,13 +179,13 @@ class GraphBuilder:
         solver's prediction of R(j) (its tilt is held by the gravity factors), else the interval's mean
         specific force when it passes the low-dynamics gate (factors/gravity.py); None without either."""
         if self._pred is not None:
-            return self._pred[0].T @ gravity.up_ref(self.config.frame)
+            return self._pred[0].T @ gravity_windows.up_ref(self.config.frame)
         p, cfg = self.prob, self.config
         if p.accel is None or cfg.frame not in ("ned", "enu"):
             return None
         i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
-        f, rate, n, _ = gravity.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
-        if n and gravity.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
+        f, rate, n, _ = gravity_windows.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        if n and gravity_windows.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
             return f / np.linalg.norm(f)
         return None
 
@@ -199,7 +200,7 @@ class GraphBuilder:
         up_body = self._vertical_body(j, bias_hat, t, w)
         if up_body is None:
             return keep
-        up_ref = gravity.up_ref(cfg.frame)
+        up_ref = gravity_windows.up_ref(cfg.frame)
         keep = np.abs(gates.dip_deg(moved, up_body) - gates.dip_deg(b_ref, up_ref)) <= cfg.mag_dip_gate_deg
         t_j = int(p.kf_t_ns[j])
         if keep.any():
@@ -231,7 +232,7 @@ class GraphBuilder:
                 t, w = interval
             t_end = int(p.kf_t_ns[j])
             q = np.append(p.mag_t_ns[s0:s1], t_end)
-            dR = gyro.partial_rotations(w, t, t_end, q, bias_hat)
+            dR = rotations.partial_rotations(w, t, t_end, q, bias_hat)
             # R(t) = R_j DeltaR(t->t_j)^T with DeltaR(t->t_j) = DeltaR(t_k->t)^T DeltaR(t_k->t_j)
             to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])        # dR_full^T dR_partial
             moved = np.einsum("nij,nj->ni", to_end, p.b_body_T[s0:s1])

@@ -55,7 +55,7 @@ with the residual rotated into the reference frame (R_hat v has the same isotrop
 
 Gravity update (ground logs with an accelerometer, frame 'ned' / 'enu', ``config.gravity``): every
 ``keyframe_dt_s`` the mean specific force since the previous such epoch, moved into the body frame at a
-magnetometer epoch with the gyro (factors/gravity.py ``window_specific_force``), is gated as in the
+magnetometer epoch with the gyro (``fusion.estimators.gravity_windows.window_specific_force``), is gated as in the
 graph (``| |f| - g | < gravity_gate_m_s2`` and mean rate below ``gravity_max_rate_rad_s``) and, when it
 passes, applied after that epoch's magnetometer update as the same vector update with unit vectors::
 
@@ -146,14 +146,14 @@ BANK_SLOW_FACTOR = 30       # ... is decided on this many times less often (30 s
 def gravity_epochs(prob, config: EstimatorConfig):
     """Per magnetometer epoch: the gated mean specific force direction (unit, body) and a use flag,
     one window every ``keyframe_dt_s`` (module docstring); counts go into ``prob.counts``."""
-    from factors import gravity
+    from fusion.estimators import gravity_windows
     M = len(prob.mag_t_ns)
     g_meas = np.zeros((M, 3))
     g_use = np.zeros(M, dtype=np.bool_)
     g_var = np.zeros(M)
     if "gravity_used" not in prob.counts:            # no accelerometer, frame eci, or config.gravity False
         return g_meas, g_use, np.array([0.0, 0.0, 1.0]), g_var
-    g_ref = gravity.up_ref(config.frame)
+    g_ref = gravity_windows.up_ref(config.frame)
     counts = {"gravity_used": 0, "gravity_rest": 0, "gravity_gated": 0, "gravity_no_accel": 0}
     step_ns = int(round(config.keyframe_dt_s * 1e9))
     gyro_t, mag_t = prob.gyro_t_ns, prob.mag_t_ns
@@ -167,12 +167,12 @@ def gravity_epochs(prob, config: EstimatorConfig):
         t_last = tm
         if i1 - i0 < 1:
             continue
-        f, rate, n, spread = gravity.window_specific_force(prob.omega[i0:i1], prob.accel[i0:i1], gyro_t[i0:i1], tm,
+        f, rate, n, spread = gravity_windows.window_specific_force(prob.omega[i0:i1], prob.accel[i0:i1], gyro_t[i0:i1], tm,
                                                            np.zeros(3))
         if n == 0:
             counts["gravity_no_accel"] += 1
-        elif gravity.passes_gate(f, rate, prob.gravity_m_s2, config.gravity_gate_m_s2, config.gravity_max_rate_rad_s):
-            rest = gravity.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
+        elif gravity_windows.passes_gate(f, rate, prob.gravity_m_s2, config.gravity_gate_m_s2, config.gravity_max_rate_rad_s):
+            rest = gravity_windows.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
             g_meas[m] = f / np.linalg.norm(f)
             g_use[m] = True
             g_var[m] = (config.gravity_rest_sigma_rad if rest else config.gravity_sigma_rad) ** 2

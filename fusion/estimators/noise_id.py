@@ -204,7 +204,7 @@ def gravity_direction_sigma(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray,
     """Per-axis sigma (rad) of the measured 'up' of a keyframe window in motion (module docstring), from
     non-overlapping windows of ``window_s`` below the rate gate and not at rest; None with fewer than
     ``GRAVITY_MIN_WINDOWS`` of them."""
-    from factors import gravity
+    from fusion.estimators import gravity_windows
     t = np.asarray(gyro_t_ns, dtype=np.int64)
     if len(t) < 4:
         return None
@@ -218,12 +218,12 @@ def gravity_direction_sigma(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray,
         rate = float(np.mean(np.linalg.norm(w, axis=1)))
         if not rate < max_rate_rad_s:
             continue
-        moved, ok = gravity.moved_specific_force(w, a, t[i0:i1], int(t[i1]), zero)
+        moved, ok = gravity_windows.moved_specific_force(w, a, t[i0:i1], int(t[i1]), zero)
         if len(moved) < 4:
             continue
         f = moved.mean(axis=0)
         spread = float(np.sqrt(np.mean(np.sum((moved - f) ** 2, axis=1))))
-        if gravity.is_rest(spread, rate, rest_spread_m_s2, rest_rate_rad_s):
+        if gravity_windows.is_rest(spread, rate, rest_spread_m_s2, rest_rate_rad_s):
             continue
         h = len(moved) // 2
         d = moved[:h].mean(axis=0) - moved[h:].mean(axis=0)

@@ -310,7 +310,7 @@ class LiveEstimator:
         """Measured and predicted body field at magnetometer sample m (attached to keyframe j):
         b_pred(t_m) = DeltaR(t_m -> t_j) R_ref_body(t_j)^T b_ref(t_m), the gyro's partial rotation as
         in GraphBuilder.add_mag_factors (to_end maps body(t_m) vectors into body(t_j))."""
-        from factors import gyro
+        from fusion.estimators import rotations
         p = self.prob
         t_m, t_j = int(p.mag_t_ns[m]), int(p.kf_t_ns[j])
         b_meas = np.array(p.b_body_T[m])
@@ -319,7 +319,7 @@ class LiveEstimator:
             return t_m, b_meas, b_pred_kf
         i0, i1 = int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j])
         a = max(i0, i0 + int(np.searchsorted(p.gyro_t_ns[i0:i1], t_m, side="right")) - 1)
-        dR = gyro.partial_rotations(p.omega[a:i1], p.gyro_t_ns[a:i1], t_j, np.array([t_m, t_j], dtype=np.int64), bias)
+        dR = rotations.partial_rotations(p.omega[a:i1], p.gyro_t_ns[a:i1], t_j, np.array([t_m, t_j], dtype=np.int64), bias)
         to_end = dR[1].T @ dR[0]
         return t_m, b_meas, to_end.T @ b_pred_kf
 
