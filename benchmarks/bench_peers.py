@@ -389,8 +389,11 @@ def declination_check(meas, config) -> tuple[bool, float]:
                                int(meas.gyro_t_ns[0])).declination_deg
     if getattr(config, "declination_deg", None) is None:
         return False, decl
+    # against the same log resolved without the option (on the ground a sensor we do not know gets a local
+    # field whose declination is set when it is resolved: replacing the config's field afterwards changes nothing)
+    from fusion.estimators.setup import RunOptions, resolve
     b0 = build_problem(short, config).b_ref_T
-    b1 = build_problem(short, config.replace(declination_deg=None)).b_ref_T
+    b1 = build_problem(short, resolve(short, RunOptions(frame=config.frame)).config).b_ref_T
     applied_deg = math.degrees(math.atan2(b1[0, 0], b1[0, 1]) - math.atan2(b0[0, 0], b0[0, 1]))
     return abs(applied_deg) > 0.5 * abs(decl) > 0.0, decl
 
