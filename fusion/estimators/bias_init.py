@@ -44,12 +44,13 @@ def attitude_free_bias(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, end_
     if m < 2:
         return bias, cov
     t_s = (mag_t_ns - mag_t_ns[0]) * 1e-9
-    period_s = float(np.median(np.diff(t_s))) if m > 1 else 0.0
+    dt = np.diff(t_s)
+    period_s = float(np.median(dt))
     if not period_s > 0:
         return bias, cov
     b_mag = float(np.median(np.linalg.norm(b_body_T, axis=1)))
     sigma_e = np.sqrt(2.0) * b_mag * mag_sigma_T        # one dot product's noise (two samples' noise)
-    c = None
+    ref_dot: dict = {}     # lag -> b_ref_i . b_ref_j (the frame-invariant target; no bias in it)
     for lag_s in LAGS_S:
         lag = int(round(lag_s / period_s))
         if lag < 1 or lag >= m:
@@ -57,16 +58,14 @@ def attitude_free_bias(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, end_
         for _ in range(ITERATIONS_PER_LAG):
             Q = partial_rotations(omega_body_rad_s, gyro_t_ns, end_t_ns, mag_t_ns, bias)
             u = np.einsum("nij,nj->ni", Q, b_body_T)
-            dt = np.diff(t_s)
             S = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * (Q[1:] + Q[:-1]) * dt[:, None, None], axis=0)])
             rows, res = [], []
             for L in sorted({max(1, int(round(l / period_s))) for l in LAGS_S if l <= lag_s}):
                 i = np.arange(m - L)
                 j = i + L
-                if c is None or L not in c:
-                    c = c or {}
-                    c[L] = np.einsum("ij,ij->i", b_ref_T[i], b_ref_T[j])
-                res.append(np.einsum("ij,ij->i", u[i], u[j]) - c[L])
+                if L not in ref_dot:
+                    ref_dot[L] = np.einsum("ij,ij->i", b_ref_T[i], b_ref_T[j])
+                res.append(np.einsum("ij,ij->i", u[i], u[j]) - ref_dot[L])
                 rows.append(np.einsum("ij,ijk->ik", np.cross(u[i], u[j]), S[j] - S[i]))
             J = np.concatenate(rows) / sigma_e
             e = np.concatenate(res) / sigma_e
