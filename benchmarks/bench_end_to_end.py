@@ -94,7 +94,7 @@ def _peer_main(name: str, log: str, out: str) -> int:
     sys.path.insert(0, REPO)
     sys.path.insert(0, HERE)
     import numpy as np
-    from bench_peers import PEERS, ImuArrays
+    from peers import PEERS, ImuArrays
     from logs.reader import read_log
     mark("import")
     meas = read_log(log)

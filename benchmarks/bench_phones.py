@@ -140,7 +140,7 @@ def magnetic_to_true_wxyz(q_wxyz: np.ndarray, decl_deg: float) -> np.ndarray:
 
 def peer_arrays(meas):
     """The log's arrays at the gyro stamps for the peers (module docstring)."""
-    from bench_peers import ImuArrays
+    from peers import ImuArrays
     j = np.clip(np.searchsorted(meas.mag_t_ns, meas.gyro_t_ns, side="right") - 1, 0, len(meas.mag_t_ns) - 1)
     dt_s = float(np.mean(np.diff(meas.gyro_t_ns))) * 1e-9
     from fusion import field
@@ -221,7 +221,7 @@ def _bias_err_deg_h(b_final_rad_s, ref_rad_s) -> float:
 
 
 def bench_trial(name: str, args, tmp: str) -> tuple[str, dict]:
-    from bench_peers import PEERS, peer_available
+    from peers import PEERS, peer_available
     folder = os.path.join(DATA_DIR, name)
     rows, results = [], {}
     ours_decl, os_bias, head_info = None, None, None

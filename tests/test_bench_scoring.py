@@ -1,4 +1,4 @@
-"""The BROAD benchmark's scoring (benchmarks/bench_peers.py ``truth_at_times`` / ``_score_rows``): an
+"""The BROAD benchmark's scoring (benchmarks/broad_scoring.py ``truth_at_times`` / ``_score_rows``, used by bench_peers.py): an
 estimate is compared with the truth at ITS OWN stamp, slerped between the samples around it.
 
 Our estimates carry the gyro stamps less the modelled gyro delay (setup.py: half a sample for a sensor we do
@@ -23,9 +23,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture(scope="module")
 def bp():
-    """benchmarks/bench_peers.py as a module (it imports its sibling ``common``)."""
+    """benchmarks/broad_scoring.py (bench_peers.py's BROAD loading and scoring) as a module (it imports its
+    siblings ``common`` and ``peers``)."""
     bench_dir = os.path.join(ROOT, "benchmarks")
-    spec = importlib.util.spec_from_file_location("bench_peers_scoring", os.path.join(bench_dir, "bench_peers.py"))
+    spec = importlib.util.spec_from_file_location("bench_broad_scoring", os.path.join(bench_dir, "broad_scoring.py"))
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod                     # dataclasses resolve their annotations through it
     sys.path.insert(0, bench_dir)
