@@ -75,6 +75,7 @@ class McapFile:
         self.series: list[Series] = []
         self.metadata: list[tuple[str, dict]] = []
         self.attachments: list[Attachment] = []
+        self.raw_chunks: list = []               # logs.mcap_scan.RawChunk: input chunks copied as they are
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[tuple, int] = {}
         self._pos = 0
@@ -92,12 +93,20 @@ class McapFile:
             self._write(record_bytes(self.schemas[-1]))
         return len(self.schemas)
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
-        self.channels.append(Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None,
+                         channel_id: Optional[int] = None) -> int:
+        """A new channel; its id is ``channel_id`` when given (an input channel whose chunks are copied as
+        they are keeps its id: their Message records name it), else one past the largest so far."""
+        taken = {c.id for c in self.channels}
+        if channel_id is None:
+            channel_id = max(taken, default=0) + 1
+        elif channel_id in taken or not 0 <= channel_id < 1 << 16:
+            raise ValueError(f"channel id {channel_id}: expected a free uint16 id, got one taken or out of range")
+        self.channels.append(Channel(id=channel_id, topic=topic, message_encoding=message_encoding,
                                      schema_id=schema_id, metadata=dict(metadata or {})))
         if self._begun:                   # streaming: a channel first seen after the start goes out now
             self._write(record_bytes(self.channels[-1]))
-        return len(self.channels)
+        return channel_id
 
     def our_schema(self, schema_name: str) -> int:
         if schema_name not in self._schema_ids:
@@ -144,6 +153,7 @@ class McapFile:
         """Write the messages collected so far as chunks and forget them (streamed output: memory
         stays bounded by what is collected between two flushes)."""
         self.begin()
+        self._write_raw_chunks()
         chunk_indexes, counts, t_min, t_max, n = self._write_chunks()
         self.series = []
         self._chunk_indexes += chunk_indexes
@@ -156,7 +166,7 @@ class McapFile:
 
     def finish(self) -> None:
         self.flush()
-        chunk_indexes, counts, n_messages = self._chunk_indexes, self._counts, self._n_messages
+        chunk_indexes, counts, n_messages = self._chunk_indexes, dict(sorted(self._counts.items())), self._n_messages
         t_min, t_max = (self._t_min or 0), (self._t_max or 0)
         attachment_indexes = []
         for att in self.attachments:
@@ -196,6 +206,35 @@ class McapFile:
         self._write(record_bytes(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
                                          summary_crc=crc)))
         self._write(MCAP_MAGIC)
+
+    def _write_raw_chunks(self) -> None:
+        """The input chunks kept whole (``raw_chunks``), each followed by its MessageIndex records: bytes
+        copied, nothing decompressed or compressed. Their channels kept their input ids (``copy_input``)."""
+        known = {c.id for c in self.channels}
+        for raw in self.raw_chunks:
+            missing = sorted(set(raw.index) - known)
+            if missing:
+                raise ValueError(f"raw chunk: expected its channels registered, got ids {missing} unknown")
+            chunk_start = self._write(raw.record)
+            index_start = self._pos
+            index_offsets = {}
+            for cid in sorted(raw.index):
+                log_time, offset = raw.index[cid]
+                entries = np.empty(len(log_time), dtype=_INDEX_ENTRY)
+                entries["log_time"], entries["offset"] = log_time, offset
+                body = entries.tobytes()
+                index_offsets[cid] = self._write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid,
+                                                             len(body)) + body)
+                self._counts[cid] = self._counts.get(cid, 0) + len(log_time)
+                self._n_messages += len(log_time)
+            self._chunk_indexes.append(ChunkIndex(
+                message_start_time=raw.message_start_time, message_end_time=raw.message_end_time,
+                chunk_start_offset=chunk_start, chunk_length=len(raw.record), message_index_offsets=index_offsets,
+                message_index_length=self._pos - index_start, compression=raw.compression,
+                compressed_size=raw.compressed_size, uncompressed_size=raw.uncompressed_size))
+            self._t_min = raw.message_start_time if self._t_min is None else min(self._t_min, raw.message_start_time)
+            self._t_max = raw.message_end_time if self._t_max is None else max(self._t_max, raw.message_end_time)
+        self.raw_chunks = []
 
     def _write_chunks(self):
         """Messages of all series in log-time order (ties: series order, then sample order).

@@ -92,6 +92,26 @@ class ChannelData:
 
 
 @dataclass
+class RawChunk:
+    """A Chunk record of the input kept as it is on disk (``scan_mcap(raw_chunks=True)``), to be copied
+    into another file without decompressing, decoding or compressing its messages again
+    (``logs.mcap_file.McapFile.raw_chunks``). Its messages were checked when it was walked (the CRC, the
+    framing, the stamps) and are not in any ``ChannelData``; the MessageIndex entries are rebuilt from
+    the walk, not copied from the file."""
+
+    record: bytes                       # the whole Chunk record: opcode, length, body
+    message_start_time: int
+    message_end_time: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+    index: dict                         # channel id -> (log_time (k,) uint64, offset in the chunk (k,) uint64)
+
+    def counts(self) -> dict:
+        return {cid: len(t) for cid, (t, _) in self.index.items()}
+
+
+@dataclass
 class McapScan:
     """What one pass over an MCAP file found (file order throughout)."""
 
@@ -111,6 +131,8 @@ class McapScan:
     orphan_messages: int = 0                                # messages naming an unknown channel
     keep: Optional[object] = None                           # (topic, schema_name) -> bool: payloads kept
     times_for_unkept: bool = True                           # log times of channels without payloads
+    raw_chunks: Optional[list] = None                       # [RawChunk] with scan_mcap(raw_chunks=True)
+    raw_exclude_topics: frozenset = frozenset()             # a chunk with one of these topics is walked
 
     def topics(self) -> dict:
         """topic -> [ChannelData] (MCAP allows several channels per topic)."""
@@ -124,7 +146,8 @@ class McapScan:
         return {name: dict(values) for name, values in self.metadata}
 
     def message_count(self) -> int:
-        return sum(len(cd.log_time_ns) for cd in self.channels.values() if cd.log_time_ns is not None)
+        return (sum(len(cd.log_time_ns) for cd in self.channels.values() if cd.log_time_ns is not None)
+                + sum(len(t) for raw in (self.raw_chunks or ()) for t, _ in raw.index.values()))
 
 
 def damage_warning(scan: McapScan) -> Optional[str]:

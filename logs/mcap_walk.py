@@ -49,7 +49,7 @@ from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Metadata,
 from fusion.errors import LogError
 
 from .cdr import FAST_SCHEMAS
-from .mcap_scan import MCAP_MAGIC, MESSAGE_HEAD, ChannelData, Int64Column, McapScan
+from .mcap_scan import MCAP_MAGIC, MESSAGE_HEAD, ChannelData, Int64Column, McapScan, RawChunk
 from .payloads import Payloads, rows_view, scatter_rows
 
 # Exceptions the mcap library and its decompressors raise on damaged input.
@@ -110,16 +110,21 @@ def open_input(path) -> tuple:
     return name, fh
 
 
-def scan_mcap(path, *, keep_all: bool = False) -> McapScan:
+def scan_mcap(path, *, keep_all: bool = False, raw_chunks: bool = False, raw_exclude_topics=()) -> McapScan:
     """Read every record of ``path`` in file order (see module docstring for damaged files).
 
     Payloads are kept for channels whose schema ``logs.cdr`` decodes; ``keep_all`` keeps every
     channel's payloads, publish times, sequence numbers and the attachments (to copy a log).
+    ``raw_chunks`` (with ``keep_all``, to copy a log into another file): a chunk that is intact, read
+    from its index (``_walk_indexed_messages``), with messages of known channels only, none on
+    ``raw_exclude_topics``, is kept as its record bytes (``scan.raw_chunks``, ``logs.mcap_scan.RawChunk``)
+    instead of its messages; every other chunk as without it.
     """
     name, fh = open_input(path)
     with fh:
         size = os.fstat(fh.fileno()).st_size
-        scan = McapScan(path=name, size_bytes=size, keep_all=keep_all)
+        scan = McapScan(path=name, size_bytes=size, keep_all=keep_all or raw_chunks,
+                        raw_chunks=[] if raw_chunks else None, raw_exclude_topics=frozenset(raw_exclude_topics))
         buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         try:
             _walk_file(buf, size, scan)
@@ -206,7 +211,7 @@ def _walk_chunk(buf, body: int, end: int, scan: McapScan) -> None:
     at = f"chunk at byte {body - 9}"
     if end - body < _CHUNK_HEAD.size + 4 + 8:
         raise _Damage(f"{at}: expected at least {_CHUNK_HEAD.size + 12} bytes of chunk header, got {end - body}")
-    _start, _end, uncompressed_size, crc = _CHUNK_HEAD.unpack_from(buf, body)
+    start_time, end_time, uncompressed_size, crc = _CHUNK_HEAD.unpack_from(buf, body)
     p = body + _CHUNK_HEAD.size
     (n,) = _U32.unpack_from(buf, p)
     if p + 4 + n + 8 > end:
@@ -227,7 +232,11 @@ def _walk_chunk(buf, body: int, end: int, scan: McapScan) -> None:
     orphans = scan.orphan_messages
     try:
         offsets = _indexed_message_offsets(buf, end)
-        if offsets is None or not _walk_indexed_messages(data, offsets, scan):
+        raw = None
+        if scan.raw_chunks is not None:
+            raw = dict(record=(buf, body - 9, end), message_start_time=start_time, message_end_time=end_time,
+                       compression=compression, compressed_size=records_length, uncompressed_size=uncompressed_size)
+        if offsets is None or not _walk_indexed_messages(data, offsets, scan, raw):
             _walk_records(data, 0, len(data), scan)
     except BaseException:
         for cid, cd in scan.channels.items():
@@ -265,12 +274,14 @@ def _indexed_message_offsets(buf, end: int) -> Optional[np.ndarray]:
     return offsets.astype(np.int64)
 
 
-def _walk_indexed_messages(data, offsets: np.ndarray, scan: McapScan) -> bool:
+def _walk_indexed_messages(data, offsets: np.ndarray, scan: McapScan, raw: Optional[dict] = None) -> bool:
     """The chunk's records read at once from the index's message offsets (vectorised, no Python object
     per message), when they tile the chunk exactly: the first at 0, each next one where the previous
     one's length ends, the last ending at the chunk's end, every one a Message record of >= 22 bytes.
     Then the record-by-record walk would visit exactly these records, so the result is the same.
-    Returns False (nothing recorded) when they do not tile it; raises ``_Damage`` as the walk would."""
+    Returns False (nothing recorded) when they do not tile it; raises ``_Damage`` as the walk would.
+    ``raw`` (``scan_mcap(raw_chunks=True)``): the chunk record's place in the file and its header; when
+    the chunk may be copied as it is (``_raw_chunk``), it is kept whole instead of message by message."""
     size = len(data)
     if offsets[0] != 0 or offsets[-1] + MESSAGE_HEAD.itemsize > size:
         return False
@@ -294,6 +305,8 @@ def _walk_indexed_messages(data, offsets: np.ndarray, scan: McapScan) -> bool:
     order = np.argsort(channel_id, kind="stable")           # file order within each channel
     ids, starts = np.unique(channel_id[order], return_index=True)
     bounds = list(starts.tolist()) + [len(order)]
+    if raw is not None and _raw_chunk(scan, raw, ids.tolist(), bounds, order, log_time, offsets):
+        return True
     for j, cid in enumerate(ids.tolist()):
         sel = order[bounds[j]:bounds[j + 1]]
         cd = scan.channels.get(cid)
@@ -309,6 +322,27 @@ def _walk_indexed_messages(data, offsets: np.ndarray, scan: McapScan) -> bool:
         if scan.keep_all:
             cd.publish_time_ns.add(publish_time[sel].astype(np.int64))
             cd.sequence.add(head["sequence"][sel].astype(np.int64))
+    return True
+
+
+def _raw_chunk(scan: McapScan, raw: dict, ids: list, bounds: list, order, log_time, offsets) -> bool:
+    """Keep a walked chunk as its record bytes (``RawChunk``) when a copy of it is the same chunk in the
+    new file: every message on a known channel with a known schema, none on ``raw_exclude_topics``
+    (those the copy leaves out), and the chunk's claimed time span that of its messages (the chunk index
+    says the same as the chunk). Returns False (nothing kept) otherwise."""
+    for cid in ids:
+        cd = scan.channels.get(cid)
+        if cd is None or cd.channel.topic in scan.raw_exclude_topics \
+                or not (cd.channel.schema_id == 0 or cd.channel.schema_id in scan.schemas):
+            return False
+    if int(log_time.min()) != raw["message_start_time"] or int(log_time.max()) != raw["message_end_time"]:
+        return False
+    index = {}
+    for j, cid in enumerate(ids):
+        sel = order[bounds[j]:bounds[j + 1]]
+        index[cid] = (log_time[sel], offsets[sel].astype(np.uint64))
+    buf, start, end = raw.pop("record")
+    scan.raw_chunks.append(RawChunk(record=bytes(buf[start:end]), index=index, **raw))
     return True
 
 

@@ -153,7 +153,9 @@ def write_fused(path, est: Estimate, *, copy_from: Optional[str] = None, dense: 
                 and os.path.samefile(os.fspath(path), os.fspath(copy_from)):
             raise LogError(f"{os.fspath(path)}: expected an output path other than the input copy_from, "
                            f"got the same file")
-        scan = scan_mcap(copy_from, keep_all=True)
+        # the input's chunks copied as they are (no decompress, decode, encode, compress), but those with a
+        # topic the new estimate replaces (FUSED_TOPICS; /tf of a fused input): those message by message
+        scan = scan_mcap(copy_from, keep_all=True, raw_chunks=True, raw_exclude_topics=FUSED_TOPICS + (S.TOPIC_TF,))
     with atomic_output(path, "MCAP output", LogError) as stream:
         out = McapFile(stream, profile=(scan.header.profile if scan is not None and scan.header else S.PROFILE))
         if scan is not None:
@@ -347,15 +349,21 @@ def copy_input(out: McapFile, scan, *, keep_fused: bool = False) -> None:
     schema_ids = {0: 0}
     for sid, schema in sorted(scan.schemas.items()):
         schema_ids[sid] = out.register_schema(schema.name, schema.encoding, schema.data)
-    for _cid, cd in sorted(scan.channels.items()):
+    raw = scan.raw_chunks or []
+    if raw and (dropped - scan.raw_exclude_topics):
+        raise ValueError(f"copy_input: chunks kept whole by a scan that did not exclude {sorted(dropped)}")
+    for cid, cd in sorted(scan.channels.items()):
         ch = cd.channel
         if ch.topic in dropped or ch.schema_id not in schema_ids:
             continue
-        new_id = out.register_channel(ch.topic, ch.message_encoding, schema_ids[ch.schema_id], ch.metadata)
+        # with chunks copied whole (their Message records name the input's ids) every channel keeps its id
+        new_id = out.register_channel(ch.topic, ch.message_encoding, schema_ids[ch.schema_id], ch.metadata,
+                                      channel_id=cid if scan.raw_chunks is not None else None)
         if cd.log_time_ns:
             out.series.append(Series(new_id, cd.log_time_ns.array(), cd.payloads, cd.publish_time_ns.array(),
                                       cd.sequence.array()))
     for name, values in scan.metadata:
         if not (was_fused and name == "fusion"):
             out.add_metadata(name, values)
+    out.raw_chunks.extend(raw)
     out.attachments.extend(scan.attachments)

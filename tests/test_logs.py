@@ -30,6 +30,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 import logs.mcap_file
 import logs.mcap_walk
+import logs.writer
 import logs.topics
 from fusion.errors import ConfigError, LogError, LogUnitsError
 from fusion.types import Estimate, GnssTrack, Measurements, Orbit, Site, Truth
@@ -532,10 +533,79 @@ def test_log_written_read_and_rewritten_decodes_to_identical_arrays(tmp_path, rn
         for name in one[topic]:
             np.testing.assert_array_equal(one[topic][name], two[topic][name], err_msg=f"{topic} {name}")
     assert_measurements_equal(read_log(tmp_path / "f2.mcap"), meas)
-    # messages interleaved in log-time order across topics, as a player reading the file in order needs
+    # the input's chunks are copied whole, so in file order they come before the estimate's chunks and
+    # overlap them in time: a reader playing by log time (mcap's indexed reader, as Foxglove's and
+    # ros2 bag's do, through the chunk indexes) merges them; in file order each channel stays in order
+    n_all = sum(len(d["stamp_ns"]) for d in two.values())
     with open(tmp_path / "f2.mcap", "rb") as fh:
-        times = [m.log_time for _, _, m in NonSeekingReader(fh).iter_messages(log_time_order=False)]
-    assert len(times) == sum(len(d["stamp_ns"]) for d in two.values()) and times == sorted(times)
+        times = [m.log_time for _, _, m in make_reader(fh).iter_messages(log_time_order=True)]
+    assert len(times) == n_all and times == sorted(times)
+    with open(tmp_path / "f2.mcap", "rb") as fh:
+        per_channel: dict = {}
+        for _, ch, m in NonSeekingReader(fh).iter_messages(log_time_order=False):
+            per_channel.setdefault(ch.topic, []).append(m.log_time)
+    assert sum(map(len, per_channel.values())) == n_all
+    for topic, t in per_channel.items():
+        assert t == sorted(t), topic
+
+
+def _chunk_records(path) -> list[bytes]:
+    """The bytes of every top-level Chunk record of the file (framing walked by hand, MCAP spec)."""
+    data = Path(path).read_bytes()
+    pos, out = 8, []
+    while pos + 9 <= len(data) - 8:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == Opcode.CHUNK:
+            out.append(data[pos:pos + 9 + length])
+        pos += 9 + length
+    return out
+
+
+def test_write_fused_copies_the_input_chunks_whole(tmp_path, rng, monkeypatch):
+    """write_fused(copy_from=) copies every chunk of a plain input byte for byte (nothing decompressed or
+    compressed again) and indexes it anew: mcap's CRC-checking readers and our MessageIndex check accept
+    the file and every input message decodes as before. A fused input's chunks hold /fusion/* and /tf,
+    which the new estimate replaces: those are walked message by message (and left out) instead."""
+    monkeypatch.setattr(logs.mcap_file, "CHUNK_SIZE_BYTES", 16 * 1024)     # many chunks in each file
+    meas = make_measurements(rng, n_gyro=3000, n_mag=300)
+    write_log(tmp_path / "a.mcap", meas)
+    est = make_estimate(rng, k=300)
+    write_fused(tmp_path / "f1.mcap", est, copy_from=str(tmp_path / "a.mcap"))
+    inputs, fused = _chunk_records(tmp_path / "a.mcap"), _chunk_records(tmp_path / "f1.mcap")
+    assert len(inputs) > 10 and fused[:len(inputs)] == inputs
+    scan = scan_mcap(tmp_path / "f1.mcap", keep_all=True, raw_chunks=True,
+                     raw_exclude_topics=logs.writer.FUSED_TOPICS + (S.TOPIC_TF,))
+    assert len(scan.raw_chunks) == len(inputs)            # ours hold /fusion/* and /tf: walked, not kept
+    data = (tmp_path / "f1.mcap").read_bytes()
+    summary = make_reader(io.BytesIO(data), validate_crcs=True).get_summary()
+    for ci in summary.chunk_indexes:                       # each MessageIndex entry names its message
+        records = zstandard.decompress(Chunk.read(ReadDataStream(io.BytesIO(
+            data[ci.chunk_start_offset + 9:ci.chunk_start_offset + ci.chunk_length]))).data,
+            max_output_size=ci.uncompressed_size)
+        n = 0
+        for channel_id, offset in ci.message_index_offsets.items():
+            index = MessageIndex.read(ReadDataStream(io.BytesIO(data[offset + 9:])))
+            for log_time, at in index.records:
+                opcode, _, cid, _, t = struct.unpack_from("<BQHIQ", records, at)
+                assert (opcode, cid, t) == (Opcode.MESSAGE, channel_id, log_time)
+                n += 1
+        pos, n_records = 0, 0                              # and every message of the chunk is indexed
+        while pos < len(records):
+            n_records += 1
+            pos += 9 + struct.unpack_from("<BQ", records, pos)[1]
+        assert n == n_records
+    n_stream = sum(1 for _ in NonSeekingReader(io.BytesIO(data), validate_crcs=True).iter_messages())
+    assert n_stream == summary.statistics.message_count == sum(summary.statistics.channel_message_counts.values())
+    assert_measurements_equal(read_log(tmp_path / "f1.mcap"), meas)
+    np.testing.assert_array_equal(read_fused(tmp_path / "f1.mcap").q_ref_body_wxyz, est.q_ref_body_wxyz)
+    # a fused input: the chunks of its old estimate (/fusion/*, /tf) are walked and left out, its copied
+    # input chunks are copied whole again
+    est2 = make_estimate(rng, k=200)                       # another estimate: none of its chunks is f1's
+    write_fused(tmp_path / "f2.mcap", est2, copy_from=str(tmp_path / "f1.mcap"))
+    assert set(_chunk_records(tmp_path / "f2.mcap")) & set(fused) == set(inputs)
+    info = log_info(tmp_path / "f2.mcap")
+    assert info["topics"]["/fusion/imu"]["count"] == len(est2.t_ns) and info["topics"]["/imu"]["count"] == 3000
+    np.testing.assert_array_equal(read_fused(tmp_path / "f2.mcap").q_ref_body_wxyz, est2.q_ref_body_wxyz)
 
 
 def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, monkeypatch):
