@@ -20,16 +20,35 @@ SETTLE_FRACTION = 0.25     # accuracy is scored after the first quarter of the r
 UNOBSERVABLE_SIGMA_DEG = 10.0
 
 
+def slerp_wxyz_at(key_t_ns: np.ndarray, q_wxyz: np.ndarray, t_ns: np.ndarray) -> Rotation:
+    """scipy's ``Slerp`` of the attitudes ``q_wxyz`` at ``key_t_ns`` (>= 2, increasing) evaluated at
+    ``t_ns`` (inside the keys' span), times in float ns counted from ``key_t_ns[0]`` in ns.
+
+    The same numbers as ``Slerp((key_t_ns - t0).astype(float), R)((t_ns - t0).astype(float))``, to the bit,
+    but at a cost that follows the queries: Slerp's set-up (a relative rotation and its rotation vector per
+    key interval) is made only for the intervals a query falls in, so 36,000 magnetometer stamps against
+    360,000 gyro-rate attitudes cost what 36,000 keys would. The interval of a query is Slerp's own rule
+    (``searchsorted(times, t) - 1``, the first key for t = t0), and each interval's arithmetic is the same
+    element-wise operations on the same numbers, so the result is identical."""
+    t0 = key_t_ns[0]
+    times = (np.asarray(key_t_ns) - t0).astype(float)
+    tq = (np.asarray(t_ns) - t0).astype(float)
+    if 2 * len(tq) < len(times) and len(tq) and tq.min() >= times[0] and tq.max() <= times[-1]:
+        i = np.clip(np.searchsorted(times, tq) - 1, 0, len(times) - 2)
+        keep = np.zeros(len(times), dtype=bool)
+        keep[i], keep[i + 1] = True, True
+        times, q_wxyz = times[keep], np.asarray(q_wxyz)[keep]
+    return Slerp(times, quat_wxyz_to_rotation(q_wxyz))(tq)
+
+
 def truth_attitude_at(truth: Truth, t_ns: np.ndarray) -> tuple[Rotation, np.ndarray]:
     """Truth R_ref_body slerped to t_ns; also a mask of times inside the truth span."""
     tt = truth.attitude_t_ns
     inside = (t_ns >= tt[0]) & (t_ns <= tt[-1])
-    rot = quat_wxyz_to_rotation(truth.q_ref_body_wxyz)
     if len(tt) == 1:
+        rot = quat_wxyz_to_rotation(truth.q_ref_body_wxyz)
         return Rotation.from_quat(np.repeat(rot.as_quat()[None], len(t_ns), 0)), inside
-    sl = Slerp((tt - tt[0]).astype(float), rot)
-    tq = np.clip(t_ns, tt[0], tt[-1]) - tt[0]
-    return sl(tq.astype(float)), inside
+    return slerp_wxyz_at(tt, truth.q_ref_body_wxyz, np.clip(t_ns, tt[0], tt[-1])), inside
 
 
 def truth_bias_at(truth: Truth, t_ns: np.ndarray) -> np.ndarray | None:

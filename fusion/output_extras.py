@@ -26,10 +26,10 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from fusion import frames
-from fusion.metrics import attitude_error_ref_rad
+from fusion.metrics import attitude_error_ref_rad, slerp_wxyz_at
 from fusion.types import Estimate, FusedExtras, Measurements
 
 
@@ -48,12 +48,10 @@ def mag_residuals_T(att: Estimate, meas: Measurements, config, hard_iron_T=None)
     t, b_meas, b_ref = t[inside], prob.b_body_T[inside], prob.b_ref_T[inside]
     if len(t) == 0:
         return t, np.zeros((0, 3))
-    R = frames.quat_wxyz_to_rotation(att.q_ref_body_wxyz)
     if len(att.t_ns) > 1:
-        t0 = att.t_ns[0]
-        R_m = Slerp((att.t_ns - t0).astype(float), R)((t - t0).astype(float))
+        R_m = slerp_wxyz_at(att.t_ns, att.q_ref_body_wxyz, t)     # Slerp's numbers, set up where t falls
     else:
-        R_m = Rotation.from_quat(np.repeat(R.as_quat(), len(t), axis=0))
+        R_m = Rotation.from_quat(np.repeat(frames.quat_wxyz_to_rotation(att.q_ref_body_wxyz).as_quat(), len(t), axis=0))
     pred = R_m.inv().apply(b_ref)
     if hard_iron_T is not None:
         pred = pred + np.asarray(hard_iron_T, dtype=float)
