@@ -30,6 +30,10 @@ from .payloads import Payloads, rows_view, scatter_rows
 
 LIBRARY = f"satfusion-logs/{__version__}"
 CHUNK_SIZE_BYTES = 1024 * 1024
+# zstd level 1, not the library's default 3: our payloads are mostly float64 noise, so level 3 makes the
+# one-hour fused file no smaller (89.92 MB against level 1's 89.89 MB) for ~20 % more CPU time in the
+# write. Deterministic as any level: the same records give the same bytes for a given zstandard version.
+ZSTD_LEVEL = 1
 
 
 #
@@ -308,7 +312,8 @@ class McapFile:
                     scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
                                    rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
             scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(i1 - i0, w))
-            compressed = zstandard.compress(records)
+            # a compressor per chunk: one ZstdCompressor must not be shared by threads (Dask, live)
+            compressed = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(records)
             chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
                           message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
                           uncompressed_size=len(records))
