@@ -19,6 +19,8 @@ CDR layout (OMG CDR / XCDR1, as rmw_fastrtps and ``mcap_ros2`` write it):
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .payloads import Payloads, rows_view
@@ -61,6 +63,7 @@ def _align(pos: int, size: int) -> int:
     return pos + (-pos % size)
 
 
+@functools.lru_cache(maxsize=256)
 def _walk(spec: tuple, strlens: tuple[int, ...]):
     """Lay out ``spec`` with the given string lengths (NUL included).
 
@@ -77,7 +80,7 @@ def _walk(spec: tuple, strlens: tuple[int, ...]):
         if kind == "str":
             pos = _align(pos, 4)
             if k == len(strlens):
-                return names, formats, offsets, 4 + pos, 4 + pos
+                return tuple(names), tuple(formats), tuple(offsets), 4 + pos, 4 + pos   # cached: immutable
             names.append(name + "_len"); formats.append("<u4"); offsets.append(4 + pos)
             pos += 4
             length = strlens[k]; k += 1
@@ -91,13 +94,14 @@ def _walk(spec: tuple, strlens: tuple[int, ...]):
         formats.append(("<" + kind, (count,)) if count > 1 else "<" + kind)
         offsets.append(4 + pos)
         pos += size * count
-    return names, formats, offsets, 4 + pos, None
+    return tuple(names), tuple(formats), tuple(offsets), 4 + pos, None
 
 
+@functools.lru_cache(maxsize=256)         # pure in hashable arguments: a chunk's block reuses the layout
 def _dtype(spec: tuple, strlens: tuple[int, ...], itemsize: int | None = None) -> np.dtype:
     names, formats, offsets, end, pending = _walk(spec, strlens)
     assert pending is None
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+    return np.dtype({"names": list(names), "formats": list(formats), "offsets": list(offsets),
                      "itemsize": end if itemsize is None else itemsize})
 
 

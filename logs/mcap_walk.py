@@ -268,7 +268,9 @@ def _indexed_message_offsets(buf, end: int) -> Optional[np.ndarray]:
         p = nxt
     if not parts:
         return None
-    offsets = np.unique(np.concatenate(parts))
+    # sorted, not np.unique: a repeated offset cannot tile the chunk (the check below then walks it
+    # record by record, as it would walk offsets deduplicated that fail to tile), and sorting is cheaper
+    offsets = np.sort(np.concatenate(parts))
     if offsets[-1] > _INT64_MAX:
         return None
     return offsets.astype(np.int64)
@@ -303,7 +305,9 @@ def _walk_indexed_messages(data, offsets: np.ndarray, scan: McapScan, raw: Optio
                       f"expected int64 ns (before year 2262)")
     channel_id = head["channel_id"]
     order = np.argsort(channel_id, kind="stable")           # file order within each channel
-    ids, starts = np.unique(channel_id[order], return_index=True)
+    sorted_ids = channel_id[order]
+    starts = np.concatenate([[0], np.flatnonzero(sorted_ids[1:] != sorted_ids[:-1]) + 1])
+    ids = sorted_ids[starts]                                # np.unique's (ids, first index), without its sort
     bounds = list(starts.tolist()) + [len(order)]
     if raw is not None and _raw_chunk(scan, raw, ids.tolist(), bounds, order, log_time, offsets):
         return True
@@ -353,7 +357,9 @@ def _compact_payloads(flat: np.ndarray, offsets: np.ndarray, sizes: np.ndarray):
     np.cumsum(sizes[:-1], out=out_offsets[1:])
     if np.all(sizes == sizes[0]):
         rows = rows_view(flat, offsets, int(sizes[0]))
-        return np.array(rows, copy=True).reshape(-1), out_offsets, sizes
+        if np.shares_memory(rows, flat):                   # a view into the chunk (rows back to back): copy
+            rows = rows.copy()
+        return rows.reshape(-1), out_offsets, sizes
     out = np.empty(int(sizes.sum()), dtype=np.uint8)
     for size in np.unique(sizes).tolist():
         sel = np.nonzero(sizes == size)[0]
