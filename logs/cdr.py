@@ -183,6 +183,9 @@ class EncodedTopic:
 
     def rows(self, idx: np.ndarray) -> np.ndarray:
         """Messages ``idx`` as a (len(idx), size) uint8 array (``encode_rows`` of those rows)."""
+        idx = np.asarray(idx)
+        if len(idx) > 1 and idx[0] >= 0 and idx[-1] - idx[0] == len(idx) - 1 and np.all(np.diff(idx) == 1):
+            idx = slice(int(idx[0]), int(idx[-1]) + 1)    # consecutive rows (the writer's chunks): views, not copies
         fields = {name: value[idx] for name, value in self._per_row.items()}
         fields.update(self._constant)
         return encode_rows(self.schema_name, self.stamp_ns[idx], self.frame_id,
