@@ -3,8 +3,13 @@
 Deterministic: the same input gives the same bytes. Nothing depends on the clock (MCAP
 log_time = publish_time = header.stamp), the header's library string is fixed (``LIBRARY``),
 metadata records are written in a fixed order, and zstd chunk compression is deterministic for a
-given zstandard version. Messages of all topics are interleaved in log-time order (ties: in the
-order the topics were added: ``logs.writer``'s module docstring, then in sample order).
+given zstandard version. The messages collected as series are interleaved in log-time order (ties:
+in the order the topics were added: ``logs.writer``'s module docstring, then in sample order).
+
+A copied input's intact chunks (``raw_chunks``, ``logs.mcap_scan.RawChunk``) are written first, byte for
+byte, each with MessageIndex records rebuilt from its walk: so in file order they overlap the new
+chunks in time. Readers that play by log time (mcap's indexed reader, Foxglove, ros2 bag) merge
+overlapping chunks through the chunk index; in file order every channel stays in log-time order.
 """
 from __future__ import annotations
 
