@@ -59,11 +59,71 @@ def truth_bias_at(truth: Truth, t_ns: np.ndarray) -> np.ndarray | None:
     return np.stack([np.interp(tq, tb, truth.gyro_bias_body_rad_s[:, i]) for i in range(3)], axis=-1)
 
 
+# Quaternion algebra on arrays, here rather than with scipy's Rotation: scipy 1.17 costs ~0.5 us per
+# element and operation, so the per-sample accuracy of one hour (360,000 gyro-rate attitudes against the
+# truth: a slerp, a product and a logarithm) took ~0.6 s; these numpy lines do it ~20x faster and agree
+# with scipy to float64 round-off (tests/test_metrics.py). Hamilton product, scalar first (wxyz):
+# quat_mul(p, q) is the rotation R_p R_q, as scipy's Rotation p * q.
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+
+
+def quat_mul_wxyz(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    pw, px, py, pz = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
+    qw, qx, qy, qz = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
+                     pw * qx + px * qw + py * qz - pz * qy,
+                     pw * qy - px * qz + py * qw + pz * qx,
+                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
+
+
+def _conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_log_wxyz(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) of unit quaternions: the shortest rotation (angle <= pi), as scipy's as_rotvec."""
+    q = np.where(q[:, :1] < 0.0, -q, q)
+    v = q[:, 1:]
+    s = np.sqrt(np.einsum("ij,ij->i", v, v))
+    angle = 2.0 * np.arctan2(s, q[:, 0])
+    # angle / s -> 2 / w as s -> 0 (atan2(s, w) ~ s / w): no division by zero at the identity
+    scale = np.where(s > 0.0, angle / np.where(s > 0.0, s, 1.0), 2.0 / q[:, 0])
+    return v * scale[:, None]
+
+
+def quat_exp_wxyz(v: np.ndarray) -> np.ndarray:
+    """Unit quaternions of rotation vectors (N, 3)."""
+    angle = np.sqrt(np.einsum("ij,ij->i", v, v))
+    # sin(angle / 2) / angle = sinc(angle / 2pi) / 2 (numpy's sinc is sin(pi x) / (pi x), 1 at 0)
+    return np.concatenate([np.cos(0.5 * angle)[:, None], v * (0.5 * np.sinc(angle / (2.0 * math.pi)))[:, None]],
+                          axis=1)
+
+
+def slerp_quat_wxyz(key_t_ns: np.ndarray, q_wxyz: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+    """The attitudes ``q_wxyz`` at ``key_t_ns`` (increasing) slerped to ``t_ns`` (clipped to the keys' span),
+    as scipy's ``Slerp``: in the key interval [t_i, t_i+1) holding t (the first for t = t_0, the last for
+    t = t_end), q_i Exp(alpha Log(q_i^-1 q_i+1)) with alpha the fraction of the interval."""
+    q_wxyz = _unit(np.asarray(q_wxyz, dtype=float))
+    if len(key_t_ns) == 1:
+        return np.repeat(q_wxyz, len(t_ns), axis=0)
+    times = (np.asarray(key_t_ns) - key_t_ns[0]).astype(float)
+    tq = (np.clip(t_ns, key_t_ns[0], key_t_ns[-1]) - key_t_ns[0]).astype(float)
+    i = np.clip(np.searchsorted(times, tq) - 1, 0, len(times) - 2)
+    alpha = (tq - times[i]) / (times[i + 1] - times[i])
+    rel = quat_log_wxyz(quat_mul_wxyz(_conj(q_wxyz[i]), q_wxyz[i + 1]))
+    return quat_mul_wxyz(q_wxyz[i], quat_exp_wxyz(rel * alpha[:, None]))
+
+
 def attitude_error_ref_rad(est: Estimate, truth: Truth) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) error rotation vectors about the reference axes, and the in-span mask."""
-    R_true, inside = truth_attitude_at(truth, est.t_ns)
-    R_est = quat_wxyz_to_rotation(est.q_ref_body_wxyz)
-    return (R_est * R_true.inv()).as_rotvec(), inside
+    """(N, 3) error rotation vectors about the reference axes, Log(R_est R_true^T) with the truth slerped to
+    the estimate's epochs (clipped to its span), and the in-span mask."""
+    tt = truth.attitude_t_ns
+    inside = (est.t_ns >= tt[0]) & (est.t_ns <= tt[-1])
+    q_true = slerp_quat_wxyz(tt, truth.q_ref_body_wxyz, est.t_ns)
+    q_est = _unit(np.asarray(est.q_ref_body_wxyz, dtype=float))
+    return quat_log_wxyz(quat_mul_wxyz(q_est, _conj(q_true))), inside
 
 
 def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:

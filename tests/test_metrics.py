@@ -25,3 +25,39 @@ def test_slerp_at_few_queries_is_scipy_slerp_to_the_bit():
     np.testing.assert_array_equal(slerp_wxyz_at(key_t_ns, q_wxyz, t_all).as_quat(),
                                   Slerp((key_t_ns - t0).astype(float), frames.quat_wxyz_to_rotation(q_wxyz))(
                                       (t_all - t0).astype(float)).as_quat())
+
+
+def test_attitude_error_is_scipys_to_round_off_and_zero_at_truth():
+    """The numpy quaternion path of attitude_error_ref_rad against scipy's Rotation and Slerp: the same
+    errors to float64 round-off (1e-12 rad: each product or logarithm of unit quaternions rounds at
+    ~1e-16, and the attitude errors we report are printed to 1e-6 deg = 2e-8 rad), including angles near
+    pi, near zero and exactly at the truth's stamps; the estimate equal to the truth gives zero."""
+    from fusion.metrics import attitude_error_ref_rad
+    from fusion.types import Estimate, Truth
+    rng = np.random.default_rng(11)
+    tt = 1_700_000_000_000_000_000 + np.cumsum(rng.integers(50_000_000, 150_000_000, 3000))   # ~10 Hz truth
+    q_true = frames.rotation_to_quat_wxyz(Rotation.random(len(tt), random_state=5))
+    q_true[::2] *= -1.0                                  # both signs of the same rotations
+    t = np.sort(np.concatenate([tt[[0, 7, -1]], rng.integers(tt[0] - 10**9, tt[-1] + 10**9, 20000)]))
+    n = len(t)
+    small = Rotation.from_rotvec(rng.normal(size=(n, 3)) * 10.0 ** rng.uniform(-12, 0, (n, 1)))
+    t0 = tt[0]
+    R_true = Slerp((tt - t0).astype(float), frames.quat_wxyz_to_rotation(q_true))(
+        (np.clip(t, tt[0], tt[-1]) - t0).astype(float))
+    R_est = small * R_true                               # errors from 1e-12 rad to ~pi
+    R_est = Rotation.concatenate([R_est[:-50], Rotation.from_rotvec(np.tile([0, 0, np.pi - 1e-9], (50, 1))) * R_true[-50:]])
+    est = Estimate(estimator="x", frame="eci", t_ns=t, q_ref_body_wxyz=frames.rotation_to_quat_wxyz(R_est),
+                   gyro_bias_body_rad_s=np.zeros((n, 3)), cov_att_rad2=np.tile(np.eye(3), (n, 1, 1)),
+                   cov_bias_rad2_s2=np.tile(np.eye(3), (n, 1, 1)))
+    truth = Truth(frame="eci", attitude_t_ns=tt, q_ref_body_wxyz=q_true)
+    err, inside = attitude_error_ref_rad(est, truth)
+    expected = (R_est * R_true.inv()).as_rotvec()
+    np.testing.assert_array_equal(inside, (t >= tt[0]) & (t <= tt[-1]))
+    near_pi = np.linalg.norm(expected, axis=1) > np.pi - 1e-6     # +-axis at pi: the same rotation either way
+    np.testing.assert_allclose(err[~near_pi], expected[~near_pi], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(err[near_pi], axis=1), np.linalg.norm(expected[near_pi], axis=1),
+                               rtol=0, atol=1e-12)
+    at_truth = Estimate(estimator="x", frame="eci", t_ns=tt, q_ref_body_wxyz=q_true,
+                        gyro_bias_body_rad_s=np.zeros((len(tt), 3)), cov_att_rad2=np.tile(np.eye(3), (len(tt), 1, 1)),
+                        cov_bias_rad2_s2=np.tile(np.eye(3), (len(tt), 1, 1)))
+    np.testing.assert_allclose(attitude_error_ref_rad(at_truth, truth)[0], 0.0, atol=1e-15)  # round-off of q q^-1
