@@ -330,10 +330,31 @@ def dc_group_delay_s(b, a, rate_hz: float) -> float:
     return float(gd_samples[0]) / rate_hz
 
 
+def butterworth_dc_delay_s(cutoff_hz: float, order: int, rate_hz: float) -> float:
+    """DC group delay (s) of ``lowpass_design``'s filter, in closed form (the same number as
+    ``dc_group_delay_s(*lowpass_design(...))`` to float64 round-off, tests/test_sensors.py).
+
+    Why not scipy.signal here: importing it (it imports scipy.stats) costs ~0.45 s of CPU, a tenth of a
+    whole `fusion run --estimator mekf` on an hour, for one number. The filter is scipy's ``butter``: the
+    analog prototype's poles p_k = W exp(j theta_k), theta_k = pi (2k + n - 1) / (2n), k = 1..n, at the
+    pre-warped cutoff W = 2 f_s tan(pi f_c / f_s), mapped by the bilinear transform z = (2 f_s + p) /
+    (2 f_s - p), with n zeros at z = -1. At DC each pole adds Re(1 / (1 - z_k)) samples of group delay and
+    each zero -1/2, and 1 / (1 - z_k) = 1/2 - f_s / p_k with Re(1 / p_k) = cos(theta_k) / W, so
+
+        tau(0) = -f_s sum_k Re(1 / p_k) samples = sum_k sin((2k - 1) pi / (2n)) / (2 f_s tan(pi f_c / f_s)) s.
+
+    (scipy's numerical group delay of (b, a) agrees to ~1e-15 relative at order 2 and loses digits at high
+    order and low cutoff, e.g. 2.5e-6 relative at order 6, f_c / f_s = 0.005: this is the exact value.)
+    """
+    n = int(order)
+    poles_sum = math.fsum(math.sin((2 * k - 1) * math.pi / (2 * n)) for k in range(1, n + 1))
+    return poles_sum / (2.0 * rate_hz * math.tan(math.pi * cutoff_hz / rate_hz))
+
+
 def lowpass_delay_s(profile: "GyroProfile", rate_hz: float) -> float:
     """DC group delay (s) of a gyro profile's low-pass at a sample rate (0 without one): what an
-    estimator subtracts from the gyro stamps so that the integrated rate lines up with the magnetometer."""
+    estimator subtracts from the gyro stamps so that the integrated rate lines up with the magnetometer
+    (``butterworth_dc_delay_s``: no scipy.signal import on the estimators' path)."""
     if profile.lowpass_hz is None or not profile.lowpass_hz < 0.45 * rate_hz:
         return 0.0
-    b, a = lowpass_design(profile.lowpass_hz, profile.lowpass_order, rate_hz)
-    return dc_group_delay_s(b, a, rate_hz)
+    return butterworth_dc_delay_s(profile.lowpass_hz, profile.lowpass_order, rate_hz)
