@@ -52,10 +52,11 @@ def _ros_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(q_wxyz, dtype=np.float64)[:, [1, 2, 3, 0]])
 
 
-def _unknown_cov(n: int) -> np.ndarray:
-    """A covariance row block with element 0 = -1: 'this quantity is not provided' (sensor_msgs)."""
-    cov = np.zeros((n, 9))
-    cov[:, 0] = -1.0
+def _unknown_cov() -> np.ndarray:
+    """A covariance with element 0 = -1: 'this quantity is not provided' (sensor_msgs); one row, which the
+    encoder broadcasts over the messages (``logs.cdr.EncodedTopic``: no (n, 9) array per topic)."""
+    cov = np.zeros(9)
+    cov[0] = -1.0
     return cov
 
 
@@ -86,15 +87,13 @@ def write_log(path, meas: Measurements, *, metadata: Optional[dict] = None) -> N
     records = _metadata_records(meas, metadata)
     with atomic_output(path, "MCAP output", LogError) as stream:
         out = McapFile(stream)
-        n = len(meas.gyro_t_ns)
-        orientation = np.zeros((n, 4))
-        orientation[:, 3] = 1.0                       # identity, flagged unknown by the covariance
-        imu_fields = dict(orientation=orientation, orientation_covariance=_unknown_cov(n),
+        orientation = np.array([0.0, 0.0, 0.0, 1.0])  # identity (every message), flagged unknown by the covariance
+        imu_fields = dict(orientation=orientation, orientation_covariance=_unknown_cov(),
                           angular_velocity=meas.omega_body_rad_s)
         if meas.accel_body_m_s2 is not None:
             imu_fields["linear_acceleration"] = meas.accel_body_m_s2
         else:
-            imu_fields["linear_acceleration_covariance"] = _unknown_cov(n)
+            imu_fields["linear_acceleration_covariance"] = _unknown_cov()
         out.topic(S.TOPIC_IMU, S.IMU, meas.gyro_t_ns, S.BODY_FRAME_ID, **imu_fields)
         out.topic(S.TOPIC_MAG, S.MAGNETIC_FIELD, meas.mag_t_ns, S.BODY_FRAME_ID, magnetic_field=meas.b_body_T)
         if meas.gnss is not None:
@@ -207,11 +206,11 @@ def _fused_topics(out, frame: str, t_ns, q_ref_body_wxyz, gyro_bias_body_rad_s, 
         t_att, q_att, cov_att, om = dense.t_ns, dense.q_ref_body_wxyz, dense.cov_att_rad2, dense.omega_body_rad_s
     ka = len(t_att)
     q_xyzw = _ros_xyzw(np.asarray(q_att))
-    omega = om if om is not None else np.zeros((ka, 3))
+    omega = om if om is not None else np.zeros(3)          # broadcast over the rows by the encoder
     out.topic(S.TOPIC_FUSED_IMU, S.IMU, t_att, frame,
               orientation=q_xyzw, orientation_covariance=np.asarray(cov_att).reshape(ka, 9),
-              angular_velocity=omega, angular_velocity_covariance=_unknown_cov(ka),
-              linear_acceleration_covariance=_unknown_cov(ka))
+              angular_velocity=omega, angular_velocity_covariance=_unknown_cov(),
+              linear_acceleration_covariance=_unknown_cov())
     out.topic(S.TOPIC_FUSED_BIAS, S.VECTOR3_STAMPED, t_ns, S.BODY_FRAME_ID, vector=gyro_bias_body_rad_s)
     var = np.diagonal(np.asarray(cov_bias_rad2_s2), axis1=1, axis2=2)
     sigma = np.sqrt(np.where(var >= 0.0, var, np.nan))      # a negative variance shows as NaN
