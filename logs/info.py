@@ -106,6 +106,10 @@ def gyro_units_warnings(topic: str, omega_body_rad_s: np.ndarray) -> list[str]:
     return warnings
 
 
+# The fields log_info decodes besides the header stamps: the magnetometer's and the gyro's values (units).
+_INFO_FIELDS = {S.IMU: ("angular_velocity",), S.MAGNETIC_FIELD: ("magnetic_field",)}
+
+
 def log_info(path) -> dict:
     """Describe an MCAP log; JSON-serialisable (no NaN: missing numbers are None).
 
@@ -140,8 +144,8 @@ def log_info(path) -> dict:
             for cd in cds:
                 for block in cd.payloads.blocks():
                     payloads.add_block(*block)
-            try:
-                d = decode(schema_name, payloads)
+            try:   # only what is used below (the stamps, the field, the rate): an Imu decoded whole is 37 float64 each
+                d = decode(schema_name, payloads, fields=_INFO_FIELDS.get(schema_name, ()))
             except ValueError as exc:
                 detail = (str(exc).splitlines() or [""])[0][:300]
                 warnings.append(f"topic {topic!r}: cannot decode as {schema_name} ({detail}); timing from log_time")
