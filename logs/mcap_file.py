@@ -317,8 +317,7 @@ class McapFile:
                     scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
                                    rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
             scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(i1 - i0, w))
-            # a compressor per chunk: one ZstdCompressor must not be shared by threads (Dask, live)
-            compressed = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(records)
+            compressed = zstandard.compress(records, level=ZSTD_LEVEL)   # one-shot: no compressor shared by threads
             chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
                           message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
                           uncompressed_size=len(records))
