@@ -89,7 +89,9 @@ def quat_log_wxyz(q: np.ndarray) -> np.ndarray:
     s = np.sqrt(np.einsum("ij,ij->i", v, v))
     angle = 2.0 * np.arctan2(s, q[:, 0])
     # angle / s -> 2 / w as s -> 0 (atan2(s, w) ~ s / w): no division by zero at the identity
-    scale = np.where(s > 0.0, angle / np.where(s > 0.0, s, 1.0), 2.0 / q[:, 0])
+    # (w = 0, a half turn, has s = 1: the where keeps 2 / 0 out of the result and errstate out of the warnings)
+    with np.errstate(divide="ignore"):
+        scale = np.where(s > 0.0, angle / np.where(s > 0.0, s, 1.0), 2.0 / q[:, 0])
     return v * scale[:, None]
 
 

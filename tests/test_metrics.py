@@ -61,3 +61,13 @@ def test_attitude_error_is_scipys_to_round_off_and_zero_at_truth():
                         gyro_bias_body_rad_s=np.zeros((len(tt), 3)), cov_att_rad2=np.tile(np.eye(3), (len(tt), 1, 1)),
                         cov_bias_rad2_s2=np.tile(np.eye(3), (len(tt), 1, 1)))
     np.testing.assert_allclose(attitude_error_ref_rad(at_truth, truth)[0], 0.0, atol=1e-15)  # round-off of q q^-1
+
+
+def test_quaternion_log_at_a_half_turn_and_at_the_identity():
+    """The two ends of Log: a rotation by exactly pi (w = 0: no division warning, |v| = pi) and the
+    identity (v = 0 exactly), against scipy."""
+    from fusion.metrics import quat_log_wxyz
+    q = np.array([[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.6, 0.8, 0.0]])
+    v = quat_log_wxyz(q)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), [np.pi, 0.0, 0.0, np.pi], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(v, Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_rotvec(), rtol=0, atol=1e-15)
