@@ -19,3 +19,9 @@ def B(k: int) -> int:
 def H(k: int) -> int:
     """Hard-iron magnetometer offset (3-vector, tesla), when estimated."""
     return gtsam.symbol("h", k)
+
+
+def V(k: int) -> int:
+    """Velocity of the sensor at keyframe k (3-vector, m/s, reference frame), on ground logs with an
+    accelerometer (factors/gravity.py)."""
+    return gtsam.symbol("v", k)

@@ -35,7 +35,32 @@ estimation and magnetic disturbance rejection", Information Fusion 91, 2023); it
 ``rest_sigma_rad``, by default 0.05 m/s^2 / g = 0.29 deg, a calibrated MEMS accelerometer's residual bias.
 
 The windows, the gate and the rest test are ``fusion.estimators.gravity_windows`` (numpy only: the MEKF
-uses them without gtsam); this module is the factor.
+uses them without gtsam); ``gravity_factor`` is the MEKF's model and the graph's before velocity states.
+
+The graph's model (``velocity_gravity_factor``): the window means' errors are NOT independent. Window k's
+mean specific force in the reference frame is gravity plus (v_k+1 - v_k) / T, so consecutive errors
+telescope: over N windows their mean is (v_end - v_start) / (N T), which falls as 1 / N, not 1 / sqrt(N).
+Measured against BROAD's optical truth (benchmarks/RESULTS.md, the README's tilt paragraph): a window's
+mean direction is off by 0.37-0.50 deg per axis over 1 s, 0.14-0.28 over 2 s, 0.06-0.13 over 4 s. An
+independent sigma per keyframe throws that structure away (and the gate threw away every window with
+motion in it). So the graph carries the sensor's velocity V(k) (reference frame, m/s) at each keyframe and
+each window is the 3-D measurement of a velocity change::
+
+    v_k+1 - v_k = T (R_ref_body(k+1) f_mean_body - g up_ref) + e,    e ~ N(0, (sigma_a T)^2 I)
+
+with sigma_a the window mean's error beyond the motion (an accelerometer's residual bias, 0.05 m/s^2;
+its white noise averages to ~0.002 m/s^2 over a 1 s window of a phone-grade MEMS), and a prior on every velocity: a carried sensor does not travel
+fast (``SPEED_SIGMA_M_S`` per axis, Huber so a faster stretch gives way instead of pulling the tilt), and
+a window at rest (the rest test above) stands still (``REST_SPEED_SIGMA_M_S``: a zero-velocity update).
+The smoother then averages the specific force in the reference frame over as long as the velocity bound
+allows, with the attitude it estimates (gyro, field and gravity together) rather than a gyro
+extrapolation: VQF's low-pass of the accelerometer in an almost-inertial frame (Laidig & Seel 2023), as
+a smoother. No magnitude or rate gate is needed: the motion is modelled, not gated. Position is not
+estimated (it is unobservable without an aid and would drift).
+
+A ``CustomFactor`` (3 keys, one per keyframe: GTSAM_NOTES' cost is for per-sample factors): no factor in
+the GTSAM 4.3 wheel relates a Rot3, two velocities and a body-frame specific force (ImuFactor needs Pose3
+states and position).
 """
 from __future__ import annotations
 
@@ -51,6 +76,10 @@ DEFAULT_LEVER_M = 0.1               # sensor offset from the rotation centre ass
 DEFAULT_MAX_RATE_RAD_S = math.sqrt(DEFAULT_GATE_M_S2 / DEFAULT_LEVER_M)
 DEFAULT_SIGMA_RAD = DEFAULT_GATE_M_S2 / G0_M_S2
 DEFAULT_REST_SIGMA_RAD = 0.05 / G0_M_S2                 # a MEMS accelerometer's residual bias, 0.05 m/s^2
+ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: that residual bias
+SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
+REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
+SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
 
 
 def predict_up_body(R_ref_body: gtsam.Rot3, up_ref_unit: np.ndarray) -> np.ndarray:
@@ -70,3 +99,44 @@ def gravity_factor(key_R: int, f_body_m_s2: np.ndarray, up_ref_unit: np.ndarray,
     return gtsam.AttitudeFactorRot3(key_R, gtsam.Unit3(np.asarray(up_ref_unit, dtype=float)),
                                     gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_rad)),
                                     gtsam.Unit3(f / n))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: np.ndarray, up_ref_unit: np.ndarray,
+                            g_m_s2: float, T_s: float, sigma_a_m_s2: float) -> gtsam.CustomFactor:
+    """The window's velocity change (module docstring): error v1 - v0 - T (R f - g up), m/s, 3-D.
+
+    Jacobians: R retracts as R Exp(xi), so d(R f)/dxi = -R [f]x and d(error)/dxi = T R [f]x."""
+    f = np.asarray(f_body_m_s2, dtype=float).copy()
+    if not (f.shape == (3,) and np.all(np.isfinite(f))):
+        raise ValueError(f"velocity gravity factor: expected a finite specific force (3,), got {f.tolist()}")
+    if not (T_s > 0.0 and sigma_a_m_s2 > 0.0):
+        raise ValueError(f"velocity gravity factor: expected T > 0 s and sigma > 0 m/s^2, got {T_s!r}, "
+                         f"{sigma_a_m_s2!r}")
+    g_up = float(g_m_s2) * np.asarray(up_ref_unit, dtype=float)
+    fx = _skew(f)
+
+    def error(this, values, H):
+        Rm = values.atRot3(key_R).matrix()
+        e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ f - g_up)
+        if H is not None:
+            H[0] = np.asfortranarray(T_s * Rm @ fx)
+            H[1] = np.asfortranarray(-np.eye(3))
+            H[2] = np.asfortranarray(np.eye(3))
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_a_m_s2) * T_s),
+                              gtsam.KeyVector([key_R, key_v0, key_v1]), error)
+
+
+def velocity_prior_factor(key_v: int, sigma_m_s: float, huber_k: float = SPEED_HUBER_K) -> gtsam.PriorFactorVector:
+    """The bound on a carried sensor's velocity: N(0, sigma^2 I) per axis, Huber beyond ``huber_k`` sigma."""
+    if not sigma_m_s > 0.0:
+        raise ValueError(f"velocity prior: expected sigma > 0 m/s, got {sigma_m_s!r}")
+    model = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_m_s))
+    if huber_k > 0:
+        model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
+    return gtsam.PriorFactorVector(key_v, np.zeros(3), model)

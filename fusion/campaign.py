@@ -80,6 +80,8 @@ def graph_marginals_at_truth(meas, config) -> dict:
         else:
             values.insert(R(k), gtsam.Rot3(Rm[k]))
             values.insert(B(k), b_true[k])
+        for key, v in builder.new_values(k):          # velocity on the ground: zero (not in the truth)
+            values.insert(key, v)
 
     def solve():
         marg = gtsam.Marginals(graph, values)

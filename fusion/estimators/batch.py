@@ -58,6 +58,9 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
     builder = GraphBuilder(prob, config)
     graph = prior_graph(prob, builder, al)
     values = initial_values(al, config) if init is None else gtsam.Values(init)
+    if init is None:
+        for key, v in builder.new_values(0):          # the builder's own states (velocity on the ground)
+            values.insert(key, v)
     if init is None and bias_hat is not None:
         values.update(B(0), np.asarray(bias_hat[0], dtype=float))
     Rk = gtsam.Rot3(al.R_ref_body0)
@@ -70,6 +73,8 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
             Rk = reset if reset is not None else Rk.compose(dR)
             values.insert(R(k + 1), Rk)
             values.insert(B(k + 1), np.zeros(3) if bias_hat is None else bias_hat[k + 1])
+            for key, v in builder.new_values(k + 1):
+                values.insert(key, v)
         if progress is not None and k % 200 == 0:
             progress(k + 1, 2 * K)
     return graph, values

@@ -1,7 +1,8 @@
 """The factor graph shared by the graph estimators (isam2, fixed-lag, batch).
 
 Key scheme (factors/__init__.py): R(k) = symbol('r', k) is the Rot3 R_ref_body at keyframe k;
-B(k) = symbol('b', k) is the gyro bias (3-vector, rad/s) over interval [k, k+1).
+B(k) = symbol('b', k) is the gyro bias (3-vector, rad/s) over interval [k, k+1); V(k) = symbol('v', k) the
+sensor's velocity (m/s, reference frame) on ground logs with an accelerometer (``GraphBuilder.new_values``).
 
 Graph, per keyframe interval k -> k+1 (keyframes every ``keyframe_dt_s`` on gyro sample times)::
 
@@ -9,10 +10,11 @@ Graph, per keyframe interval k -> k+1 (keyframes every ``keyframe_dt_s`` on gyro
     B(k) --Between(sigma_rw sqrt(dt))--> B(k+1)  bias random walk
     R(k+1) --MagFactor1 x n                      every magnetometer sample in (t_k, t_k+1], moved into
                                                  keyframe k+1's body frame by the gyro's partial rotation
-    R(k+1) --AttitudeFactorRot3 (gravity)        ground logs with an accelerometer (frame ned/enu,
+    V(k), V(k+1), R(k+1) --gravity (velocity)    ground logs with an accelerometer (frame ned/enu,
                                                  ``config.gravity``): the interval's specific force moved
-                                                 into keyframe k+1's frame, when it passes the low-dynamics
-                                                 gate (factors/gravity.py); used / gated counted
+                                                 into keyframe k+1's frame measures the velocity change
+                                                 V(k) -> V(k+1) through R(k+1); V(k+1) gets a speed bound
+                                                 (zero velocity at rest) (factors/gravity.py)
     R(0): prior from the alignment (TRIAD / Wahba / single vector with a wide weak axis)
     B(0): prior N(0, turn-on spread)
 
@@ -33,7 +35,7 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from factors import B, H, R
+from factors import B, H, R, V
 from factors import bias_random_walk, gravity, gyro, heading, mag_heading, magnetometer, priors, rest
 from fusion import frames
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
@@ -99,6 +101,7 @@ class GraphBuilder:
         self.resets[k] = al
         graph.add(priors.attitude_prior_factor(R(k + 1), al.R_ref_body0, al.cov_ref_rad2))
         self.add_mag_factors(graph, k + 1, bias_hat)     # only samples exactly at t_k+1 remain
+        self.add_velocity_prior(graph, k + 1)             # the velocity restarts from its bound alone
         return graph, gtsam.Rot3()
 
     def interval(self, k: int, bias_hat: np.ndarray):
@@ -128,22 +131,39 @@ class GraphBuilder:
         self.predicted = self._pred = None
         return self.interval(k, bias_hat)
 
+    def new_values(self, k: int) -> list:
+        """(key, initial value) of the builder's own states at keyframe k beyond R(k) and B(k): the
+        velocity V(k) on ground logs with an accelerometer (factors/gravity.py), else none. The solvers
+        insert them with R(k) and B(k) (and stamp them alike in the fixed-lag window)."""
+        return [(V(k), np.zeros(3))] if self.use_gravity else []
+
+    def add_velocity_prior(self, graph, j: int, at_rest: bool = False) -> None:
+        """The bound on V(j) (factors/gravity.py): a carried sensor's speed, or standing still at rest."""
+        if self.use_gravity:
+            graph.add(gravity.velocity_prior_factor(V(j), gravity.REST_SPEED_SIGMA_M_S if at_rest
+                                                    else gravity.SPEED_SIGMA_M_S))
+
     def add_gravity_factor(self, graph, j: int, bias_hat, t, w) -> None:
-        """The interval's mean specific force, in keyframe j's body frame, as a gravity factor on R(j)
-        when it passes the low-dynamics gate (factors/gravity.py)."""
-        p, cfg = self.prob, self.config
+        """The interval's mean specific force, in keyframe j's body frame, as the measurement of the velocity
+        change V(j-1) -> V(j) through R(j) (factors/gravity.py), and V(j)'s prior (still when the window
+        is at rest: VQF's rest thresholds). Every window with accelerometer samples is used: the motion is
+        modelled, not gated (``gravity_gated`` stays 0)."""
+        p = self.prob
         i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
         f, rate, n, spread = gravity_windows.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
         if n == 0:
             p.counts["gravity_no_accel"] += 1
-        elif gravity_windows.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
-            rest = gravity_windows.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
-            sigma = cfg.gravity_rest_sigma_rad if rest else cfg.gravity_sigma_rad
-            graph.add(gravity.gravity_factor(R(j), f, self.up_ref, sigma))
-            p.counts["gravity_used"] += 1
-            p.counts["gravity_rest"] += int(rest)
-        else:
-            p.counts["gravity_gated"] += 1
+            self.add_velocity_prior(graph, j)       # nothing measured the change: V(j) has its bound alone
+            return
+        rest = gravity_windows.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
+        T = (int(p.kf_t_ns[j]) - int(p.kf_t_ns[j - 1])) * 1e-9
+        # the mean's error beyond the motion (factors/gravity.py); the samples' spread is motion, which the
+        # velocity change models, and the white noise averages to ~0.002 m/s^2 over a window
+        graph.add(gravity.velocity_gravity_factor(R(j), V(j - 1), V(j), f, self.up_ref, p.gravity_m_s2, T,
+                                                  gravity.ACCEL_SIGMA_M_S2))
+        self.add_velocity_prior(graph, j, at_rest=rest)
+        p.counts["gravity_used"] += 1
+        p.counts["gravity_rest"] += int(rest)
 
     def _innovation_gate(self, j: int, moved: np.ndarray, b_ref: np.ndarray, sig: np.ndarray) -> np.ndarray:
         """Chi-square gate of each sample against the incremental solver's prediction of R(j) (the
@@ -304,6 +324,7 @@ def prior_graph(prob: Problem, builder: GraphBuilder, al: Alignment) -> gtsam.No
     else:
         g.add(bias_random_walk.bias_prior_factor(B(0), builder.config.gyro_bias_prior_sigma_rad_s))
     builder.add_mag_factors(g, 0, np.zeros(3) if al.bias0_rad_s is None else np.asarray(al.bias0_rad_s, float))
+    builder.add_velocity_prior(g, 0)
     if builder.config.hard_iron:
         g.add(gtsam.PriorFactorVector(H(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
             3, builder.config.hard_iron_prior_sigma_T * 1e9)))     # nT inside the graph
@@ -336,6 +357,8 @@ def isam2_params(config: EstimatorConfig) -> gtsam.ISAM2Params:
     tmap.insert(("r", np.full(3, config.relin_threshold_rot_rad)))
     tmap.insert(("b", np.full(3, config.relin_threshold_bias_rad_s)))
     tmap.insert(("h", np.full(3, 1.0)))          # hard-iron state, nT
+    tmap.insert(("v", np.full(3, 1.0)))          # velocity, m/s: every factor is linear in it (relinearising
+                                                 # it changes no Jacobian), so only a large move triggers it
     params.setRelinearizeThreshold(tmap)
     params.relinearizeSkip = config.relinearize_skip
     params.findUnusedFactorSlots = True   # passing own params silently turns it off (GTSAM_NOTES)

@@ -36,6 +36,8 @@ class IncrementalGraph:
         self.solver, self.fixed_lag = solver, fixed_lag
         self.graph = prior_graph(prob, builder, al)
         self.values = initial_values(al, config)
+        for key, v in builder.new_values(0):          # the builder's own states (velocity on the ground)
+            self.values.insert(key, v)
         self.stamps = {key: prob.t_s(0) for key in self.values.keys()}
         self.R_cur = gtsam.Rot3(al.R_ref_body0)
         self.b_hat = np.zeros(3)
@@ -105,6 +107,9 @@ class IncrementalGraph:
         t = self.prob.t_s(k + 1)
         self.stamps[R(k + 1)] = t
         self.stamps[B(k + 1)] = t
+        for key, v in self.builder.new_values(k + 1):
+            self.values.insert(key, v)
+            self.stamps[key] = t
         if self.config.hard_iron:
             self.stamps[H(0)] = t       # re-stamped so the fixed-lag smoother keeps the constant state
         last = k + 1 == self.prob.n_keyframes - 1
