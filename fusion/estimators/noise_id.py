@@ -12,8 +12,10 @@ second difference cancels the bias and any steady angular acceleration. Over the
 cut keeps the noise-only blocks and drops the moving ones). nd(tau) is computed for tau from one sample
 to 0.25 s: a low-pass makes it rise at short tau up to the true density (measured: the MPU6050 model's
 DLPF plateaus from ~0.2 s), motion makes it rise at long tau (a walking person: from the first samples
-on), white noise is flat. The estimate is the flattest stretch of that curve (the mean of its two ends);
-its sigma is the scatter of the pooled blocks over sqrt(blocks).
+on), white noise is flat. The estimate is the flattest stretch of that curve (the mean of its two ends)
+before it first rises faster than tau^2 (``MOTION_SLOPE``: motion grows as tau^2.5, a low-pass at most
+as tau^1.5; a phone carried on a walk moves at every tau and its curve flattens again only far above the
+noise: 500x the true density on a simulated walk, seed 1, before this cut); its sigma is the scatter of the pooled blocks over sqrt(blocks).
 
 Magnetometer: the first differences of the quietest 0.5 s windows give the per-sample white noise. The field model's own
 error (a building's field, another field model in orbit) is not white: it shows as the spread of
@@ -76,6 +78,10 @@ def _window_stats(x: np.ndarray, n_win: int):
 HADAMARD_TAU_S = 0.25          # longest averaging time of the density curve
 HADAMARD_SAMPLES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128)   # averaging lengths tried, in samples
 HADAMARD_BLOCK = 8             # triples of tau-means per block (the block is what the quiet search ranks)
+MOTION_SLOPE = 2.0             # d log nd / d log tau above which the curve is motion, not noise: a smooth rate's
+                               # Hadamard residual grows as tau^2.5 (its second difference ~ tau^2); a sensor's
+                               # low-pass makes white noise rise more slowly up to its density (the MPU6050
+                               # model's DLPF: at most tau^1.5); white noise is flat
 
 
 def _quiet_pool(var: np.ndarray) -> np.ndarray:
@@ -134,7 +140,11 @@ def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEs
     else:                      # the flattest stretch of nd(tau): white noise there (module docstring)
         slopes = [abs(math.log(curve[i + 1][1] / curve[i][1]) / math.log(curve[i + 1][0] / curve[i][0]))
                   for i in range(len(curve) - 1)]
-        j = int(np.argmin(slopes))
+        # ... among the stretches before the curve first rises faster than MOTION_SLOPE: past that it is
+        # motion, whose curve can flatten again at long tau far above the noise (a walk that never stops)
+        steep = [i for i, sl in enumerate(slopes) if sl > MOTION_SLOPE]
+        cand = slopes[:steep[0]] if steep and steep[0] > 0 else slopes[:1] if steep else slopes
+        j = int(np.argmin(cand))
     m, value, per = curve[j]
     if j + 1 < len(curve):
         value = 0.5 * (value + curve[j + 1][1])
