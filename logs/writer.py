@@ -282,6 +282,9 @@ class FusedStreamWriter:
         self._out = McapFile(self._cm.__enter__())
         self._rows: list = []
         self._extras: list[FusedExtras] = []
+        self._dense: list = []           # attitude rows at gyro samples (append_attitude_rows), in time order
+        self.dense_rows = 0
+        self._dense_pending = 0
         self.epochs = 0
         self._open = True
 
@@ -293,24 +296,51 @@ class FusedStreamWriter:
         if extras is not None:
             self._extras.append(extras)
         self.epochs += 1
-        if len(self._rows) >= self.flush_every:
+        if len(self._rows) >= self.flush_every or self._dense_pending >= 20 * self.flush_every:
             self._flush()
+
+    def append_attitude_rows(self, t_ns, q_ref_body_wxyz, cov_att_rad2, omega_body_rad_s) -> None:
+        """The attitude at gyro samples between the epochs (``fusion live``'s per-sample estimate), n rows in
+        time order: ``/fusion/imu`` and ``/tf`` then carry these rows and the epochs' own (an epoch's row
+        replaces a row given here at its stamp), as ``write_fused`` with ``dense``; the bias topics stay at
+        the epochs. Give them before the epoch that follows them (``append``)."""
+        t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        if len(t_ns):
+            self._dense.append((t_ns, np.asarray(q_ref_body_wxyz, float).reshape(-1, 4),
+                                np.asarray(cov_att_rad2, float).reshape(-1, 3, 3),
+                                np.asarray(omega_body_rad_s, float).reshape(-1, 3)))
+            self.dense_rows += len(t_ns)
+            self._dense_pending += len(t_ns)
 
     def _flush(self) -> None:
         if not self._rows:
             return
         cols = list(zip(*self._rows))
         extras = _joined_extras(self._extras)
-        self._rows, self._extras = [], []
+        dense = None
+        if self._dense:
+            from types import SimpleNamespace
+            t_e = np.array(cols[0], dtype=np.int64)
+            t, q, c, w = (np.concatenate(x) for x in zip(*self._dense))
+            keep = ~np.isin(t, t_e)
+            t = np.concatenate([t[keep], t_e])
+            order = np.argsort(t, kind="stable")
+            dense = SimpleNamespace(t_ns=t[order], q_ref_body_wxyz=np.concatenate([q[keep], np.stack(cols[1])])[order],
+                                    cov_att_rad2=np.concatenate([c[keep], np.stack(cols[3])])[order],
+                                    omega_body_rad_s=np.concatenate([w[keep], np.stack(cols[5])])[order])
+        self._rows, self._extras, self._dense, self._dense_pending = [], [], [], 0
         _fused_topics(self._out, self.frame, np.array(cols[0], dtype=np.int64), np.stack(cols[1]),
-                      np.stack(cols[2]), np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]), extras=extras)
+                      np.stack(cols[2]), np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]), dense=dense,
+                      extras=extras)
         self._out.flush()
 
     def close(self) -> str:
         """Finish the file and rename it into place; returns the path."""
         self._flush()
         self._out.add_metadata("fusion", {"estimator": str(self.estimator), "frame": self.frame,
-                                          "has_omega": "true", "streamed": "true"})
+                                          "has_omega": "true", "streamed": "true",
+                                          "attitude_rows": "every gyro sample" if self.dense_rows
+                                          else "estimator epochs"})
         self._out.finish()
         self._open = False
         self._cm.__exit__(None, None, None)

@@ -55,6 +55,15 @@ def _assert_same_estimates(got, want) -> None:
     np.testing.assert_allclose(got.cov_att_rad2, want.cov_att_rad2, rtol=1e-9, atol=1e-18)
 
 
+def _at_epochs(est):
+    """A fused file's rows at the estimator's epochs (read_fused: the bias topic's stamps)."""
+    at = np.isin(est.t_ns, est.diagnostics["epoch_t_ns"])
+    return dataclasses.replace(est, t_ns=est.t_ns[at], q_ref_body_wxyz=est.q_ref_body_wxyz[at],
+                               gyro_bias_body_rad_s=est.gyro_bias_body_rad_s[at], cov_att_rad2=est.cov_att_rad2[at],
+                               cov_bias_rad2_s2=est.cov_bias_rad2_s2[at],
+                               omega_body_rad_s=None if est.omega_body_rad_s is None else est.omega_body_rad_s[at])
+
+
 def _batch_filtered(meas, config, estimator):
     est = get_estimator(estimator)(meas, config)
     return est.filtered if est.filtered is not None else est
@@ -82,9 +91,12 @@ def test_max_speed_replay_equals_fixed_lag_run(orbit_log, tmp_path, capsys):
                      "--record", str(live_out)]) == 0
     out = capsys.readouterr().out
     assert "fusion live summary" in out and "update latency" in out and "end of the log" in out
-    batch, rec = read_fused(run_out), read_fused(live_out)
-    # the same filtered estimates at the same keyframe times (one per second plus the last sample); the
-    # run's /fusion/imu has a row at every gyro sample, the keyframes' rows among them
+    batch, rec_all = read_fused(run_out), read_fused(live_out)
+    # the same filtered estimates at the same keyframe times (one per second plus the last sample); both
+    # /fusion/imu have a row at every gyro sample (the live one: the per-sample estimate), the keyframes'
+    # rows among them
+    rec = _at_epochs(rec_all)
+    assert len(rec_all.t_ns) == len(batch.t_ns)          # one row per gyro sample in both
     at = np.isin(batch.t_ns, rec.t_ns)
     batch = dataclasses.replace(batch, t_ns=batch.t_ns[at], q_ref_body_wxyz=batch.q_ref_body_wxyz[at],
                                 gyro_bias_body_rad_s=batch.gyro_bias_body_rad_s[at], cov_att_rad2=batch.cov_att_rad2[at],
@@ -113,7 +125,7 @@ def test_live_session_equals_the_batch_filtered_estimate(scenario, duration_s, k
     rec = live.Recorder(str(tmp_path / "live.mcap"), estimator, config.frame)
     live.LiveSession(live.LogReplay(meas, config.frame), config, live.LiveOptions(speed=None, estimator=estimator),
                      sinks=[rec]).run()
-    _assert_same_estimates(read_fused(rec.close()), _batch_filtered(meas, config, estimator))
+    _assert_same_estimates(_at_epochs(read_fused(rec.close())), _batch_filtered(meas, config, estimator))
 
 
 def test_recorder_streams_the_diagnostic_rows_across_chunk_flushes(tmp_path):
@@ -189,7 +201,7 @@ def _live_run(meas, config, tmp_path):
     rec = live.Recorder(str(tmp_path / f"live_{config.mag_gate_fraction:g}.mcap"), "fixed-lag", config.frame)
     summary = live.LiveSession(live.LogReplay(meas, config.frame), config,
                                live.LiveOptions(speed=None, estimator="fixed-lag"), sinks=[rec]).run()
-    est = read_fused(rec.close())
+    est = _at_epochs(read_fused(rec.close()))
     err, _ = attitude_error_ref_rad(est, meas.truth)
     t = (est.t_ns - est.t_ns[0]) * 1e-9
     return summary, est, t, np.degrees(np.linalg.norm(err, axis=1))
@@ -307,7 +319,7 @@ def test_foxglove_client_sees_the_fused_file_topics_and_the_layout_resolves_on_t
             await asyncio.sleep(0.2)
             subscribed.set()
             got: dict = {i: [] for i in want.values()}
-            while sum(map(len, got.values())) < 60:
+            while min(map(len, got.values())) < 10:      # /tf comes at every gyro sample, the others per update
                 msg = await asyncio.wait_for(ws.recv(), 30.0)
                 if isinstance(msg, bytes) and msg[0] == 1:          # MessageData: op, subscription, log time
                     sub_id, log_time_ns = struct.unpack_from("<IQ", msg, 1)

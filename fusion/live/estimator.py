@@ -11,6 +11,7 @@ import numpy as np
 
 from fusion.errors import ConfigError
 from fusion.live.problem import StreamProblem
+from fusion.live.propagate import Propagator, SampleRows
 
 LIVE_ESTIMATORS = ("fixed-lag", "isam2")
 
@@ -49,6 +50,7 @@ class LiveEstimator:
         self.config = config if config.keyframes_per_update == 1 else config.replace(keyframes_per_update=1)
         self.estimator = estimator
         self.prob = StreamProblem(self.config)
+        self.prop = self._propagator()
         self.position = position            # Measurements with the site / orbit / GNSS track
         self.loop = None
         self.alignment = None
@@ -158,6 +160,7 @@ class LiveEstimator:
                              f"{(self._gap_at_ns - (self.prob.t0_ns or self._gap_at_ns)) * 1e-9:.1f} s of the "
                              f"segment: the attitude restarts from a new alignment, the bias is kept")
         self.prob = StreamProblem(self.config)
+        self.prop = self._propagator()
         self.loop = None
         self.alignment = None
         self._next_k = 0
@@ -167,6 +170,22 @@ class LiveEstimator:
         pending, self._pending = self._pending, None
         for item in pending:
             self.add(*item)
+
+    def _propagator(self) -> Propagator:
+        return Propagator(self.config.gyro_noise_density_rad_s_sqrt_hz, self.prob.delay_ns)
+
+    def samples(self) -> Optional[SampleRows]:
+        """The per-sample estimate (``fusion.live.propagate``) of every gyro sample received since the last
+        call, up to and including the one that closes the next keyframe to solve (its solution then replaces
+        it); None before the alignment or when nothing new arrived."""
+        prop, p = self.prop, self.prob
+        if self.loop is None or prop.k is None:
+            return None
+        j = prop.k + 1
+        if j < p.n_keyframes:
+            i_kf = int(p.kf_gyro_idx[j])
+            return prop.carry(p, i_kf + 1, i_kf)
+        return prop.carry(p, p.gyro_t_ns.end, None)
 
     def updates(self, stop=None) -> Iterator[Update]:
         """Every update the data received so far allows (``stop()`` True: return early); across a gyro gap
@@ -297,6 +316,7 @@ class LiveEstimator:
         s0, s1 = int(p.mag_slices[j]), int(p.mag_slices[j + 1])
         mag = self._mag_prediction(j, s1 - 1, np.asarray(R), b) if s1 > s0 else (None, None, None)
         self._carry = (np.asarray(b, float).copy(), np.asarray(Pb, float).copy(), int(p.kf_t_ns[j]))
+        self.prop.reset(j, int(p.kf_gyro_idx[j]), int(p.kf_t_ns[j]), q, b, P, Pb)
         upd = Update(k=j, t_ns=int(p.kf_t_ns[j]), data_t_ns=int(p.kf_t_ns[j]) + p.delay_ns,
                      R_ref_body=np.asarray(R), q_ref_body_wxyz=q, gyro_bias_body_rad_s=np.asarray(b),
                      cov_att_ref_rad2=np.asarray(P), cov_bias_rad2_s2=np.asarray(Pb), omega_body_rad_s=omega,

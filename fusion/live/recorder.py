@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from typing import Optional
 
+import numpy as np
+
 from fusion.errors import ConfigError
 from fusion.live.estimator import Update
 
@@ -26,12 +28,26 @@ class Recorder:
             raise ConfigError(f"recording {path}: expected a file path, got a directory")
         self.path, self.estimator, self.frame = os.fspath(path), estimator, frame
         self._w = FusedStreamWriter(path, estimator, frame)
+        self._samples: list = []             # per-sample rows since the last keyframe solution
+
+    def on_samples(self, rows, session) -> None:
+        """The per-sample estimates (``fusion.live.propagate``): written with the next keyframe solution."""
+        self._samples.append((rows.t_ns, rows.q_ref_body_wxyz, rows.cov_att_ref_rad2, rows.omega_body_rad_s))
+
+    def _write_samples(self) -> None:
+        if self._samples:
+            t, q, c, w = (np.concatenate(x) for x in zip(*self._samples))
+            self._samples = []
+            self._w.append_attitude_rows(t, q, c, w)
 
     @property
     def epochs(self) -> int:
         return self._w.epochs
 
     def on_update(self, upd: Update, session) -> None:
+        """The keyframe solution (its epoch) and the per-sample rows before it (the writer keeps the
+        solution's row at its own stamp, where the prediction was)."""
+        self._write_samples()
         self._w.append(upd.t_ns, upd.q_ref_body_wxyz, upd.gyro_bias_body_rad_s, upd.cov_att_ref_rad2,
                        upd.cov_bias_rad2_s2, upd.omega_body_rad_s, extras=session.extras_of(upd))
 
@@ -43,6 +59,7 @@ class Recorder:
         if self._w.epochs == 0:
             self._w.abort()
             return None
+        self._write_samples()               # samples after the last solution (a stop before the final flush)
         return self._w.close()
 
     def abort(self) -> None:

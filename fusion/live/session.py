@@ -13,8 +13,9 @@ from fusion.estimators.setup import RunOptions, resolve
 from fusion.live.estimator import LiveEstimator, Update
 from fusion.live.recorder import Recorder
 from fusion.live.serial import open_serial_source
-from fusion.live.sources import (_END, Block, OrbitStream, StreamReplay, _Prefetch, _TruthWindow, _with_reference,
-                                 open_stream)
+from fusion.live.propagate import SampleRows
+from fusion.live.sources import (_END, NOT_YET, Block, OrbitStream, StreamReplay, _Prefetch, _TruthWindow,
+                                 _with_reference, open_stream)
 from fusion.live.status import LatencyHistogram, LiveOptions, LiveStatus, LiveSummary
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
 
@@ -59,8 +60,15 @@ class LiveSession:
         self.sinks = list(sinks)
         self.stop = stop or StopRequest()
         self.reader_dropped = dict(reader_dropped or {})
-        self.latency = LatencyHistogram()
-        self.solver_latency = LatencyHistogram()
+        self.latency = LatencyHistogram()            # the update's work: factors + solver + estimate + marginals
+        self.solver_latency = LatencyHistogram()     # its solver + marginals part
+        self.sample_latency = LatencyHistogram()     # arrival of a gyro sample -> its per-sample estimate
+        self.solution_latency = LatencyHistogram()   # arrival of a keyframe's last sample -> its solution
+        self.last_sample: Optional[SampleRows] = None
+        self.samples = 0
+        self.catch_up_samples = 0
+        self._deliveries: deque = deque()            # (newest stamp, wall time) of each delivery, at --speed max
+        self._starved = False                        # the current block is used up, the next one not here yet
         self.truth = _TruthWindow()
         self.last: Optional[Update] = None
         self.updates = 0
@@ -95,10 +103,29 @@ class LiveSession:
 
     # -- time ------------------------------------------------------------------------------------
     def _stream_at(self, wall_s: float) -> int:
+        if self._realtime:                  # a board: its lines are stamped on arrival with the host clock
+            return self.source.stamp_ns_at(wall_s)
         return self._t_first_ns + int((wall_s - self._wall0) * self.options.speed * 1e9)
 
     def _due(self, t_ns: int) -> float:
+        if self._realtime:
+            return self.source.arrival_s(t_ns)
         return self._wall0 + (t_ns - self._t_first_ns) * 1e-9 / self.options.speed
+
+    @property
+    def _realtime(self) -> bool:
+        return hasattr(self.source, "arrival_s")
+
+    def arrival_s(self, t_ns: int, now: float) -> float:
+        """Wall time (``time.perf_counter``) at which the message stamped ``t_ns`` reached the session: a board's
+        line when it arrived (the host clock's stamp), a paced replay's message when it was due, at --speed max
+        when it was delivered (``now`` if not found)."""
+        if self.options.speed is not None:
+            return self._due(t_ns)
+        d = self._deliveries
+        while len(d) > 1 and d[0][0] < t_ns:
+            d.popleft()
+        return d[0][1] if d and d[0][0] >= t_ns else now
 
     @property
     def stream_s(self) -> float:
@@ -108,16 +135,22 @@ class LiveSession:
         return (self._last_stamp_ns - self._t_first_ns) * 1e-9
 
     # -- blocks ----------------------------------------------------------------------------------
-    def _load_next_block(self) -> None:
-        item = self._pf.get(give_up=self.stop.is_set)
+    def _load_next_block(self, timeout: Optional[float] = None) -> bool:
+        """The next block from the source (``timeout`` s at most: False when it is not there yet)."""
+        item = self._pf.get(give_up=self.stop.is_set, timeout=timeout)
+        if item is NOT_YET:
+            self._starved = True
+            return False
+        self._starved = False
         if item is _END:                    # stop requested while waiting
             self._block = None
-            return
+            return True
         self._block, self._ig, self._im = item, 0, 0
         if item is None:
             self._exhausted = True
         else:
             self.truth.push(item)
+        return True
 
     def _next_stamp(self) -> Optional[int]:
         blk = self._block
@@ -126,8 +159,10 @@ class LiveSession:
         cand = [int(a[i]) for a, i in ((blk.gyro_t_ns, self._ig), (blk.mag_t_ns, self._im)) if i < len(a)]
         return min(cand) if cand else blk.t_end_ns
 
-    def _deliver(self, target_ns: int, now: float) -> None:
-        """Hand every message stamped <= target_ns to the estimator (loading blocks as needed)."""
+    def _deliver(self, target_ns: int, now: float) -> bool:
+        """Hand every message stamped <= target_ns to the estimator, loading blocks the source has ready;
+        False when a block is used up and the next one is not there yet (the loop waits for it after the
+        per-sample estimates and the updates of what was delivered)."""
         while self._block is not None:
             blk = self._block
             g1 = int(np.searchsorted(blk.gyro_t_ns, target_ns, side="right"))
@@ -142,6 +177,8 @@ class LiveSession:
                 self._last_stamp_ns = max(int(blk.gyro_t_ns[g1 - 1]) if g1 > g0 else -1,
                                           int(blk.mag_t_ns[m1 - 1]) if m1 > m0 else -1, self._last_stamp_ns or -1)
                 self._rate.append((now, n))
+                if self.options.speed is None:
+                    self._deliveries.append((self._last_stamp_ns, now))
                 while self._rate[0][0] < now - 2.0:        # bounded: the last two seconds only
                     self._rate.popleft()
                 if self.options.speed is not None:
@@ -154,9 +191,31 @@ class LiveSession:
                         self.late_messages += late
             self._ig, self._im = g1, m1
             if g1 == len(blk.gyro_t_ns) and m1 == len(blk.mag_t_ns) and target_ns >= blk.t_end_ns - 1:
-                self._load_next_block()
+                if not self._load_next_block(timeout=0.0):
+                    return False
                 continue
+            return True
+        return True
+
+    # -- the per-sample estimate -------------------------------------------------------------------
+    def _emit_samples(self) -> None:
+        """The per-sample estimates of the gyro samples received since the last call (``LiveEstimator.samples``),
+        their latency from arrival, to the sinks that take them (``on_samples``)."""
+        rows = self.estimator.samples()
+        if rows is None:
             return
+        self.samples += len(rows)
+        self.last_sample = rows
+        for s in self.sinks:
+            f = getattr(s, "on_samples", None)
+            if f is not None:
+                f(rows, self)
+        now = time.perf_counter()           # handed to the dashboard, the Foxglove stream and the recorder
+        if self._catching_up:               # their data waited for the alignment: counted apart
+            self.catch_up_samples += len(rows)
+        else:
+            for t in rows.data_t_ns.tolist():
+                self.sample_latency.add(max(now - self.arrival_s(t, now), 0.0))
 
     # -- updates ---------------------------------------------------------------------------------
     def _handle(self, updates) -> Iterator[Update]:
@@ -176,6 +235,8 @@ class LiveSession:
             else:
                 self.latency.add(upd.latency_s)
                 self.solver_latency.add(upd.solver_latency_s)
+                if not self._catching_up:
+                    self.solution_latency.add(max(now - self.arrival_s(upd.data_t_ns, now), 0.0))
                 if self._catching_up:
                     self.catch_up_updates += 1
                 elif self.options.speed is not None and \
@@ -185,6 +246,7 @@ class LiveSession:
             self.last = upd
             for s in self.sinks:
                 s.on_update(upd, self)
+            self._emit_samples()                # the samples after it, carried from this solution
             yield upd
 
     def _score(self, upd: Update) -> None:
@@ -273,6 +335,9 @@ class LiveSession:
             updates=self.updates, msgs_per_s=self.msgs_per_s(), behind_s=self.behind_s,
             late_updates=self.late_updates, late_messages=self.late_messages,
             dropped=sum(self.dropped().values()), att_err_deg=self.att_err_deg, bias_err_deg_h=self.bias_err_deg_h,
+            last_sample=self.last_sample, sample_latency_p50_ms=self.sample_latency.percentile_s(50) * 1e3,
+            sample_latency_p99_ms=self.sample_latency.percentile_s(99) * 1e3,
+            solution_latency_p99_ms=self.solution_latency.percentile_s(99) * 1e3,
             source_status=self.source.status_text() if hasattr(self.source, "status_text") else "")
 
     # -- the loop --------------------------------------------------------------------------------
@@ -308,9 +373,11 @@ class LiveSession:
                     target = (self._horizon_ns + MAX_STEP_NS if opt.speed is None else self._stream_at(now))
                     if t_stop is not None:
                         target = min(target, t_stop)
+                    complete = not self._starved
                     if target > self._horizon_ns:
-                        self._deliver(target, now)
+                        complete = self._deliver(target, now)
                         self._horizon_ns = target
+                    self._emit_samples()
                     n_updates = 0
                     for upd in self._handle(self.estimator.updates(stop=self.stop.is_set)):
                         n_updates += 1
@@ -322,9 +389,12 @@ class LiveSession:
                     if self._exhausted:
                         reason = "end of the log" if getattr(self.source, "is_log", False) else "end of the source"
                         break
-                    if t_stop is not None and self._horizon_ns >= t_stop:
+                    if t_stop is not None and self._horizon_ns >= t_stop and complete:
                         reason = f"--duration {opt.duration_s:g} s"
                         break
+                    if self._starved:               # wait for the source's next block (a board: its next line)
+                        self._load_next_block(timeout=MAX_SLEEP_S)
+                        continue
                     if opt.speed is not None:
                         nxt = self._next_stamp()
                         wait = MAX_SLEEP_S if nxt is None else min(max(self._due(nxt) - now, 0.0), MAX_SLEEP_S)
@@ -355,6 +425,8 @@ class LiveSession:
             late_messages=self.late_messages, late_messages_catch_up=self.late_messages_catch_up,
             behind_episodes=self.behind_episodes, max_behind_s=self.max_behind_s, messages=self.messages,
             dropped=self.dropped(), latency=self.latency.summary_ms(), solver_latency=self.solver_latency.summary_ms(),
+            sample_latency=self.sample_latency.summary_ms(), solution_latency=self.solution_latency.summary_ms(),
+            samples=self.samples, catch_up_samples=self.catch_up_samples,
             align_ms=self.align_ms, alignment_method=None if al is None else al.method, final=self.last, truth=truth,
             gated=self.gated())
 

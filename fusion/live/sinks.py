@@ -52,7 +52,16 @@ def _status_fields(st: LiveStatus) -> list[tuple[str, str]]:
             r = (u.b_meas_body_T - u.b_pred_body_T) * NT_PER_T
             rows.append(("mag residual", f"{_fmt(r, '{:+.0f}')} nT (|r| {np.linalg.norm(r):.0f} nT, "
                                          f"{u.n_mag} epochs in the update)"))
-    rows.append(("latency", f"p50 {st.latency_p50_ms:.2f} ms  p99 {st.latency_p99_ms:.2f} ms  "
+    smp = st.last_sample
+    if smp is not None and len(smp):
+        ypr_now = Rotation.from_quat(smp.q_ref_body_wxyz[-1][[1, 2, 3, 0]]).as_euler("ZYX", degrees=True)
+        sig_now = np.sqrt(np.maximum(np.diag(smp.cov_att_ref_rad2[-1]), 0.0)) * RAD2DEG
+        rows.append(("attitude now", f"yaw/pitch/roll {_fmt(ypr_now, '{:+.2f}')} deg, sigma {_fmt(sig_now, '{:.3f}')} "
+                                     f"deg ({(smp.t_ns[-1] - smp.kf_t_ns) * 1e-9:.2f} s of gyro since keyframe "
+                                     f"{smp.k})"))
+    rows.append(("latency", f"sample p50 {st.sample_latency_p50_ms:.3f} ms  p99 {st.sample_latency_p99_ms:.3f} ms;  "
+                            f"keyframe solution p99 {st.solution_latency_p99_ms:.2f} ms;  update p50 "
+                            f"{st.latency_p50_ms:.2f} ms  p99 {st.latency_p99_ms:.2f} ms  "
                             + (f"last {u.latency_s * 1e3:.2f} ms  " if u is not None else "") + f"({st.updates} updates)"))
     behind = f"  BEHIND by {st.behind_s:.1f} s" if st.behind_s > BEHIND_WARN_S else ""
     rows.append(("stream rate", f"{st.msgs_per_s:,.0f} msg/s  late: {st.late_updates} updates, "
@@ -171,7 +180,8 @@ class FoxglovePublisher:
         self._lat = foxglove.Channel("/fusion/latency", context=self.ctx, schema=_json_schema(
             "update latency", {"update_ms": ("number", "this update"), "p50_ms": ("number", "median so far"),
                                "p99_ms": ("number", "99th percentile so far"),
-                               "behind_s": ("number", "how far the stream is behind schedule")}))
+                               "behind_s": ("number", "how far the stream is behind schedule"),
+                               "sample_p99_ms": ("number", "per-sample estimate latency, 99th percentile so far")}))
         self.truth = truth
 
     @property
@@ -197,8 +207,22 @@ class FoxglovePublisher:
         self._att_sigma.log({**{f"{a}_deg": float(sig[i]) for i, a in enumerate("xyz")}, "weakest_deg": weakest,
                              "unobservable": weakest > UNOBSERVABLE_SIGMA_DEG}, log_time=t)
         self._lat.log({"update_ms": upd.latency_s * 1e3, "p50_ms": session.latency.percentile_s(50) * 1e3,
-                       "p99_ms": session.latency.percentile_s(99) * 1e3, "behind_s": session.behind_s}, log_time=t)
+                       "p99_ms": session.latency.percentile_s(99) * 1e3, "behind_s": session.behind_s,
+                       "sample_p99_ms": session.sample_latency.percentile_s(99) * 1e3}, log_time=t)
         self.server.broadcast_time(t)
+
+    def on_samples(self, rows, session) -> None:
+        """The per-sample estimate: ``/fusion/imu``, ``/tf`` and the attitude sigma at every gyro sample (the
+        bias topics with the keyframe solution's bias, held), the bytes a recording holds."""
+        from logs.writer import fused_messages
+        n = len(rows)
+        for topic, _schema, log_time, payload in fused_messages(
+                self.frame, rows.t_ns, rows.q_ref_body_wxyz, np.repeat(rows.gyro_bias_body_rad_s[None], n, axis=0),
+                rows.cov_att_ref_rad2, np.repeat(rows.cov_bias_rad2_s2[None], n, axis=0), rows.omega_body_rad_s):
+            channel = self._raw.get(topic)
+            if channel is not None:
+                channel.log(payload, log_time=log_time)
+        self.server.broadcast_time(int(rows.t_ns[-1]))
 
     def on_tick(self, session) -> None:
         pass

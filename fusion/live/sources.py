@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Iterator, Optional
@@ -253,6 +254,7 @@ def _with_reference(blocks: Iterator[Block], position, config) -> Iterator[Block
 
 
 _END = object()
+NOT_YET = object()               # _Prefetch.get with a timeout: no block yet
 
 
 class _Prefetch:
@@ -282,15 +284,19 @@ class _Prefetch:
         except BaseException as exc:        # handed to the consumer, raised there
             self._put(exc)
 
-    def get(self, give_up) -> object:
-        """The next block, None at the end; ``_END`` is never returned. ``give_up()`` True: returns
-        ``_END`` while waiting (a stop was requested)."""
+    def get(self, give_up, timeout: Optional[float] = None) -> object:
+        """The next block, None at the end. ``give_up()`` True: returns ``_END`` while waiting (a stop was
+        requested); ``timeout`` s passed without a block (0: do not wait): returns ``NOT_YET``."""
+        t_end = None if timeout is None else time.monotonic() + timeout
         while True:
+            wait = 0.1 if t_end is None else min(0.1, t_end - time.monotonic())
             try:
-                item = self._q.get(timeout=0.1)
+                item = self._q.get(timeout=wait) if wait > 0 else self._q.get_nowait()
             except queue.Empty:
                 if give_up():
                     return _END
+                if t_end is not None and time.monotonic() >= t_end:
+                    return NOT_YET
                 continue
             if isinstance(item, BaseException):
                 raise item

@@ -95,6 +95,10 @@ class LiveStatus:
     att_err_deg: Optional[float]
     bias_err_deg_h: Optional[np.ndarray]
     source_status: str = ""             # a serial port's line counters (fusion.live.serial)
+    last_sample: Optional[object] = None  # the newest per-sample estimates (fusion.live.propagate.SampleRows)
+    sample_latency_p50_ms: float = float("nan")
+    sample_latency_p99_ms: float = float("nan")
+    solution_latency_p99_ms: float = float("nan")
 
 
 @dataclass
@@ -128,6 +132,10 @@ class LiveSummary:
     record: Optional[str] = None
     record_epochs: int = 0
     gated: Optional[dict] = None   # magnetometer samples gated: mag_gated (magnitude), mag_innovation_gated, ...
+    sample_latency: Optional[dict] = None     # arrival of a gyro sample -> its per-sample estimate
+    solution_latency: Optional[dict] = None   # arrival of a keyframe's closing sample -> the keyframe solution
+    samples: int = 0                          # per-sample estimates emitted
+    catch_up_samples: int = 0                 # of which during the post-alignment catch-up (not in the latency)
 
     def as_dict(self) -> dict:
         """The fields as a dict, the final update as its state (time, attitude, bias, covariances)."""
@@ -153,12 +161,17 @@ class LiveSummary:
         if self.alignment_method:
             rows.append(("alignment", f"{self.alignment_method}, {self.align_ms:.1f} ms"))
         lat, sol = self.latency, self.solver_latency
+        smp, kfs = self.sample_latency, self.solution_latency
+        if smp and smp["updates"]:
+            rows.append(("sample latency", f"{_pcts(smp)} over {smp['updates']} gyro samples (arrival -> the "
+                                           f"per-sample estimate)" + (f"; {self.catch_up_samples} more in the "
+                                                                      f"catch-up" if self.catch_up_samples else "")))
+        if kfs and kfs["updates"]:
+            rows.append(("solution latency", f"{_pcts(kfs)} (arrival of a keyframe's last sample -> its solution)"))
         if lat["updates"]:
-            rows.append(("update latency", f"p50 {lat['p50_ms']:.2f} ms, p95 {lat['p95_ms']:.2f} ms, "
-                                           f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
-                                           f"over {lat['updates']} updates"))
-            rows.append(("  solver alone", f"p50 {sol['p50_ms']:.2f} ms, p95 {sol['p95_ms']:.2f} ms, "
-                                           f"p99 {sol['p99_ms']:.2f} ms, max {sol['max_ms']:.2f} ms"))
+            rows.append(("update latency", f"{_pcts(lat)} over {lat['updates']} updates (factors + solver + "
+                                           f"marginals)"))
+            rows.append(("  solver alone", _pcts(sol)))
         if self.speed is None:
             rows.append(("late", "not applicable at --speed max"))
         else:
@@ -191,6 +204,10 @@ class LiveSummary:
         w = max(len(k) for k, _ in rows)
         title = "fusion live summary"
         return "\n".join([title, "-" * len(title)] + [f"  {k:<{w}}  {v}" for k, v in rows])
+
+
+def _pcts(d: dict) -> str:
+    return f"p50 {d['p50_ms']:.2f} ms, p95 {d['p95_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms, max {d['max_ms']:.2f} ms"
 
 
 def _fmt(v, fmt="{:+.3f}") -> str:
