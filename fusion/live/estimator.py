@@ -171,6 +171,9 @@ class LiveEstimator:
         for item in pending:
             self.add(*item)
 
+    def warm_up(self) -> None:
+        warm_up()
+
     def _propagator(self) -> Propagator:
         return Propagator(self.config.gyro_noise_density_rad_s_sqrt_hz, self.prob.delay_ns)
 
@@ -345,3 +348,16 @@ class LiveEstimator:
 
 
 UNOBSERVABLE_SIGMA_DEG = 10.0    # same threshold as fusion.metrics
+
+
+def warm_up() -> None:
+    """Load now what the alignment and the first updates would (gtsam, the graph modules, the compiled
+    kernels from numba's disk cache: ~0.5 s holding the interpreter lock), so that they do not stall a
+    stream that is already running: a board's lines are stamped on arrival by a reader thread that needs
+    the lock, and a port left unread fills the pty / USB buffer (the board then sends a burst)."""
+    import gtsam  # noqa: F401
+
+    from factors import gyro
+    from fusion.estimators import alignment, graph, isam2, problem  # noqa: F401
+    gyro.warm_up()
+    Propagator.warm_up()

@@ -101,7 +101,7 @@ class LineClock:
 
     def _check_period(self, intervals_ns) -> None:
         x = np.asarray(intervals_ns, dtype=float)
-        x = x[x > 0]
+        x = x[x > 1000.0]        # not the 1 ns steps of a burst's stamps forced increasing (serial.py: spaced back)
         if not len(x):
             return
         med = float(np.median(x))

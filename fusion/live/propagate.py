@@ -79,6 +79,12 @@ class Propagator:
         self.P_bias = np.array(P_bias, dtype=float)
         self.sb2 = float(np.trace(P_bias)) / 3.0
 
+    @staticmethod
+    def warm_up() -> None:
+        """Compile (or load from numba's disk cache) the kernel now, not at the first sample."""
+        _carry(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros((1, 3)), np.array([0, 1], dtype=np.int64), np.zeros(3),
+               np.empty((1, 4)))
+
     @property
     def next_index(self) -> int:
         return self._i + 1

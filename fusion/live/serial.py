@@ -7,9 +7,10 @@ source of the live engine (``fusion.live.session.LiveSession``: the same estimat
 
 Lines: ``logs.serial_lines`` (the thesis firmware's printf line, as ``fusion import serial`` reads it, or
 a CSV with a header naming columns and units). The port: pyserial, read in the source's background
-thread (``fusion.live.sources._Prefetch``), ``BLOCK_S`` = 0.5 s of lines handed to the session at a time (so the
-estimate trails the board by about half a second; the per-block IGRF call, ~25 ms, stays out of the
-update latency).
+thread (``fusion.live.sources._Prefetch``), the lines handed to the session as soon as they arrived (a block
+of whatever came; an empty block after ``BLOCK_S`` = 0.5 s without any). The session delivers each line at its
+arrival (``SerialSource.arrival_s``) and measures the per-sample estimate's latency from it; the site's IGRF
+reference is computed once an hour, outside the line path.
 
 Time
 ----
@@ -108,6 +109,7 @@ class SerialSource:
         except Exception as exc:                  # pyserial's SerialException, or OSError
             raise ConfigError(f"--serial {port}: expected a serial device to read, got: {exc}") from None
         self._utc0_ns, self._mono0_ns = time.time_ns(), time.monotonic_ns()
+        self._perf0_s = time.perf_counter()       # the session's wall clock at the same instant
         self.clock = LineClock(period_s)
         self.notes: queue.SimpleQueue = queue.SimpleQueue()
         self.counters = {"lines_ok": 0, "lines_malformed": 0, "lines_partial": 0, "lines_blank": 0, "headers": 0,
@@ -136,6 +138,15 @@ class SerialSource:
     # -- the host clock ------------------------------------------------------------------------
     def now_ns(self) -> int:
         return self._utc0_ns + (time.monotonic_ns() - self._mono0_ns)
+
+    def arrival_s(self, t_ns: int) -> float:
+        """The session's wall time (``time.perf_counter``) of the host-clock stamp ``t_ns``: when the line
+        arrived (the session delivers each line then, and measures its latency from it)."""
+        return self._perf0_s + (int(t_ns) - self._utc0_ns) * 1e-9
+
+    def stamp_ns_at(self, wall_s: float) -> int:
+        """The host-clock stamp of the session's wall time ``wall_s`` (``arrival_s``'s inverse)."""
+        return self._utc0_ns + int(round((wall_s - self._perf0_s) * 1e9))
 
     # -- the port ------------------------------------------------------------------------------
     def _lost(self, exc, buf: bytearray) -> None:
@@ -231,8 +242,10 @@ class SerialSource:
                     pass
 
     def blocks(self) -> Iterator:
-        """Blocks [a, a + BLOCK_S) on the host clock, each handed over once the host clock passed its end
-        (a line stamped before a block already handed over goes into the next one)."""
+        """Blocks [a, b) on the host clock: handed over as soon as lines arrived (b = the host clock then),
+        or empty after ``BLOCK_S`` without any (so the session sees time pass). A line stamped before a
+        block already handed over (stamped, not yet queued by the reader thread) goes into the next one,
+        its stamp moved up to that block's start (microseconds)."""
         reader = threading.Thread(target=self._read_loop, name="fusion-live-serial", daemon=True)
         reader.start()
         a = self.now_ns()
@@ -242,21 +255,26 @@ class SerialSource:
             while True:
                 b = a + self.block_ns
                 wait_s = (b - self.now_ns()) * 1e-9 + HANDOVER_MARGIN_S
-                if wait_s > 0:
-                    time.sleep(wait_s)
+                try:
+                    pending.append(self._q.get(timeout=wait_s) if wait_s > 0 else self._q.get_nowait())
+                except queue.Empty:
+                    pass
                 while True:
                     try:
-                        item = self._q.get_nowait()
+                        pending.append(self._q.get_nowait())
                     except queue.Empty:
                         break
+                for item in pending:
                     if isinstance(item, BaseException):
                         raise item
-                    pending.append(item)
+                if pending:                       # lines: hand them over now
+                    b = min(b, max(self.now_ns(), max(int(x[0]) for x in pending), a) + 1)
                 t, w, m = [], [], []
                 while pending and pending[0][0] < b:
                     ti, wi, bi = pending.popleft()
                     last = max(int(ti), last + 1, a)
                     t.append(last), w.append(wi), m.append(bi)
+                b = max(b, last + 1)              # stamps moved up to the start stay inside
                 t = np.array(t, dtype=np.int64)
                 w = np.array(w, dtype=float).reshape(-1, 3)
                 m = np.array(m, dtype=float).reshape(-1, 3)
@@ -430,6 +448,8 @@ def open_serial_source(serial: SerialOptions, options=None, *, site=None, warn=N
     if options.frame not in (None, "ned", "enu"):
         raise ConfigError(f"--frame: a board on the ground uses 'ned' or 'enu', got {options.frame!r}")
     parser = line_parser(serial.line_format, mag_units=serial.mag_units, gyro_z_fill_deg_s=serial.gyro_z_fill_deg_s)
+    from fusion.live.estimator import warm_up
+    warm_up()                                  # before the port opens: nothing loads while lines arrive
     source = SerialSource(serial.port, parser, site=site, baud=serial.baud, period_s=serial.period_s)
     setup = resolve(source.position, options)
     for w in setup.warnings if warn is not None else ():

@@ -56,6 +56,7 @@ class LiveSession:
         self.source = source
         self.options = options
         self.estimator = LiveEstimator(config, options.estimator, source.position)
+        self.estimator.warm_up()            # before the source starts: nothing loads while lines arrive
         self.config = self.estimator.config
         self.sinks = list(sinks)
         self.stop = stop or StopRequest()
