@@ -68,6 +68,7 @@ class LiveEstimator:
         self._pending: Optional[list] = None       # deliveries after a gap, for the next segment
         self._limbo: list = []                     # magnetometer rows after the last gyro, maybe in a gap
         self._carry = None                         # (bias, cov, t_ns) of the last update, for a restart
+        self._rest: Optional[_RestRuns] = None     # live rest detection (ground, with an accelerometer)
         self._counts_before: dict = {}             # counters of the finished segments
 
     @property
@@ -161,6 +162,7 @@ class LiveEstimator:
                              f"segment: the attitude restarts from a new alignment, the bias is kept")
         self.prob = StreamProblem(self.config)
         self.prop = self._propagator()
+        self._rest = None
         self.loop = None
         self.alignment = None
         self._next_k = 0
@@ -294,11 +296,18 @@ class LiveEstimator:
             solver = gtsam.ISAM2(isam2_params(cfg))
         self.loop = IncrementalGraph(self.prob, builder, self.alignment, solver, cfg,
                                      fixed_lag=self.estimator == "fixed-lag")
+        self._rest = _RestRuns(self.prob, cfg, period_s) if (
+            cfg.rest_detection and self.prob.accel is not None and cfg.frame in ("ned", "enu")) else None
         return self._collect(0, t_start)
 
     def _step(self) -> Update:
         t_start = time.perf_counter()
         k = self._next_k
+        if self._rest is not None:             # before interval k is built: its zero-rotation factor
+            for kk, dt_s in self._rest.test(k):      # the first intervals of a run, found now: added late
+                if self.estimator != "fixed-lag" or (k - kk) * self.config.keyframe_dt_s < self.config.lag_s:
+                    from factors import R, rest
+                    self.loop.graph.add(rest.rest_factor(R(kk), R(kk + 1), dt_s))
         self.loop.step(k)                      # always an update: keyframes_per_update == 1
         self._next_k = k + 1
         return self._collect(k + 1, t_start)
@@ -348,6 +357,55 @@ class LiveEstimator:
 
 
 UNOBSERVABLE_SIGMA_DEG = 10.0    # same threshold as fusion.metrics
+
+
+class _RestRuns:
+    """Rest detection on the stream (issue #16 item 4): the batch's test (``problem.rest_intervals``: each
+    interval through ``stillness.still_interval``, runs of at least ``stillness.MIN_RUN_INTERVALS`` grouped as
+    ``stillness.still_runs`` does) decided causally, interval k when its update runs. The intervals are the
+    batch's own set; a run's first intervals are known only when the run is long enough, so their
+    zero-rotation factors join a later update (``test`` returns them) instead of their own, so the filtered
+    estimate at them differs from the batch's filtered one (the smoothed graph is the same).
+    ``prob.rest_intervals`` (what ``GraphBuilder.interval`` reads) holds the current run's intervals only."""
+
+    def __init__(self, prob, config, period_s: float):
+        self.prob, self.config, self.period_s = prob, config, float(period_s)
+        self.run: list = []
+        self.ref = None
+        self.found = 0
+        prob.rest_intervals = set()                 # replaces the buffer's batch decision: one causal rule
+        prob.counts["rest_intervals"] = 0
+
+    def test(self, k: int) -> list:
+        """Decide interval k -> k+1 (its data is in: keyframe k+1 is cut); returns the earlier intervals of
+        a run that has just become long enough, as (k, interval s): their factors are late."""
+        from fusion.estimators import stillness
+        p, cfg = self.prob, self.config
+        i0, i1 = int(p.kf_gyro_idx[k]), int(p.kf_gyro_idx[k + 1])
+        m0, m1 = int(p.mag_slices[k + 1]), int(p.mag_slices[k + 2])
+        dirs = stillness.still_interval(p.omega[i0:i1], p.accel[i0:i1], p.b_body_T[m0:m1],
+                                        cfg.gyro_noise_density_rad_s_sqrt_hz, self.period_s, p.gravity_m_s2,
+                                        cfg.gravity_gate_m_s2)
+        p.rest_intervals.discard(k - 1 - stillness.MIN_RUN_INTERVALS)     # built long ago: bounded memory
+        if dirs is None:
+            self.run = []
+            return []
+        if self.run and k == self.run[-1][0] + 1 and _angle(dirs[0], self.ref[0]) <= stillness.GRAVITY_FLOOR_RAD \
+                and _angle(dirs[1], self.ref[1]) <= stillness.FIELD_FLOOR_RAD:
+            self.run.append((k, p.t_s(k + 1) - p.t_s(k)))
+        else:
+            self.run, self.ref = [(k, p.t_s(k + 1) - p.t_s(k))], dirs
+        n = len(self.run)
+        if n < stillness.MIN_RUN_INTERVALS:
+            return []
+        p.rest_intervals.add(k)
+        self.found += 1 if n > stillness.MIN_RUN_INTERVALS else n
+        p.counts["rest_intervals"] = self.found
+        return self.run[:-1] if n == stillness.MIN_RUN_INTERVALS else []
+
+
+def _angle(u: np.ndarray, v: np.ndarray) -> float:
+    return float(np.arccos(np.clip(float(u @ v), -1.0, 1.0)))
 
 
 def warm_up() -> None:
