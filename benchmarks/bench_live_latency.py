@@ -1,6 +1,20 @@
-"""Update latency of ``fusion live``: the 20 Hz serial board case and ``--speed max`` on a simulated orbit.
+"""Latency of ``fusion live``: a paced 20 Hz serial session through a pseudo-terminal, the 20 Hz serial board
+case and ``--speed max`` on a simulated orbit.
 
-Two streams through ``fusion.live.LiveSession`` (the engine ``fusion live`` runs; no dashboard):
+``paced``: ``fusion live --serial`` as a user runs it, in real time: the thesis board of tests/serial_board.py
+(``FakeBoard``: a pty pair, ``lab-static`` lines at 20 Hz with +-5 ms jitter, three dropped lines, a burst of
+garbage, a torn line and a 2 s unplug) read by ``fusion.live.serial.SerialSource`` into a ``LiveSession`` with
+the recorder, for ``--paced-s`` (10 minutes by default, 60 s with ``--quick``). Per gyro line:
+
+- sample latency: the line's arrival (the host clock's stamp, taken by the reader thread) to its per-sample
+  estimate handed to the sinks (``LiveSession.sample_latency``): what the user sees;
+- keyframe-solution latency: arrival of the line that closes a keyframe to that keyframe's solution
+  (``solution_latency``), and inside it the update's work (factors + solver + marginals) and the solver +
+  marginals alone, wall; the CPU time (``time.thread_time``) of the update and of the per-sample step;
+
+then the counters against what the board injected, and ``fusion run`` on the recording.
+
+Two more streams through ``fusion.live.LiveSession`` at full speed (no dashboard):
 
 - ``serial``: the thesis board as ``fusion live --serial`` sees it: ``lab-static`` at 20 Hz gyro and
   magnetometer, the z rate filled with 0 (``--gyro-z-fill 0``), a ground site, the model numbers and the
@@ -20,8 +34,9 @@ between-factor, one bias between-factor and the same number of ``MagFactor1`` pe
 read back with both marginals), built with constant objects outside the timed region: what the update
 would cost if building the factors were free.
 
-    .venv/bin/python benchmarks/bench_live_latency.py                      # 10 min serial + 1 h orbit
-    .venv/bin/python benchmarks/bench_live_latency.py --serial-s 60 --orbit-s 600 --profile
+    .venv/bin/python benchmarks/bench_live_latency.py                # 10 min paced + 10 min serial + 1 h orbit
+    .venv/bin/python benchmarks/bench_live_latency.py --quick        # 60 s paced, 60 s serial, 600 s orbit
+    .venv/bin/python benchmarks/bench_live_latency.py --serial-s 60 --orbit-s 600 --paced-s 0 --profile
 
 ``--profile``: a cProfile of the updates only (inside ``_step``), top functions by own time.
 Not part of the tests.
@@ -105,6 +120,82 @@ class _Collect:
 
     def close(self) -> None:
         pass
+
+
+def _hist(h) -> str:
+    """p50 / p99 / max of a ``fusion.live.status.LatencyHistogram``, ms."""
+    return f"{h.percentile_s(50) * 1e3:6.3f} / {h.percentile_s(99) * 1e3:6.3f} / {h.max_s * 1e3:7.3f}"
+
+
+def paced_session(duration_s: float, tmp: str) -> dict:
+    """The paced serial session of the module docstring; returns its numbers (and prints them)."""
+    from fusion import live
+    from fusion.cli import main as cli_main
+    from fusion.estimators.setup import RunOptions
+    from fusion.live.serial import SerialOptions, open_serial_source
+    from fusion.simulate import simulate
+    from fusion.types import Site
+    from logs.reader import read_fused
+    from tests.serial_board import FakeBoard, thesis_lines
+    n = int(round(duration_s / 0.05))
+    # faults at fixed fractions of the session (a 60 s one gets each once, as the 10-minute one)
+    faults = dict(drop_at=(n // 10, n // 2, (9 * n) // 10), garbage_at=n // 6, garbage_lines=20, torn_at=n // 3,
+                  disconnect_at=(2 * n) // 3, disconnect_s=2.0, jitter_s=0.005, seed=5)
+    meas = simulate("lab-static", duration_s=duration_s + 2.0, seed=9, gyro_rate_hz=20.0, mag_rate_hz=20.0)
+    link = os.path.join(tmp, "ttyBENCH")
+    board = FakeBoard(thesis_lines(meas)[:n], link, **faults)
+    source, setup, recorder_class, extra = open_serial_source(
+        SerialOptions(port=link, gyro_z_fill_deg_s=0.0), RunOptions(), site=Site(*SITE))
+    rec_path = os.path.join(tmp, "paced.mcap")
+    recorder = recorder_class(rec_path, "fixed-lag (live)", setup.config.frame)
+    sink = _Collect()
+    session = live.LiveSession(source, setup.config, live.LiveOptions(speed=1.0, duration_s=duration_s + 1.5),
+                               sinks=[sink, recorder] + extra)
+    timed = _Timed(session.estimator, False)
+    emit = session._emit_samples
+    emit_cpu: list = []
+
+    def timed_emit():
+        c0 = time.thread_time()
+        emit()
+        emit_cpu.append(time.thread_time() - c0)
+    session._emit_samples = timed_emit
+    load0, wall0, cpu0 = os.getloadavg(), time.perf_counter(), time.process_time()
+    board.start()
+    try:
+        summary = session.run()
+    finally:
+        timed.restore()
+        board.stop()
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    load1 = os.getloadavg()
+    path = recorder.close()
+    inj, got = board.injected, source.counts()
+    keys = ("lines_malformed", "lines_partial", "disconnects", "lines_dropped", "gaps", "lines_missed_disconnected")
+    counters_ok = got["lines_ok"] == inj["lines_sent_whole"] and all(got[k] == inj[k] for k in keys)
+    rerun = os.path.join(tmp, "paced_rerun.mcap")
+    import contextlib
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc = cli_main(["run", path, "-o", rerun, "--estimator", "fixed-lag"]) if path else -1
+    n_rows = len(read_fused(path).t_ns) if path else 0
+    emit_cpu = [x for x in emit_cpu if x > 0] or [0.0]
+    print(f"\npaced: fusion live --serial through a pty, {meas.source} lines at 20 Hz, real time, {duration_s:g} s; "
+          f"{summary.updates} updates, {summary.samples} per-sample estimates; wall {wall:.1f} s, process CPU "
+          f"{cpu:.1f} s; load average {load0[0]:.2f} {load0[1]:.2f} -> {load1[0]:.2f} {load1[1]:.2f}")
+    print("  per line / keyframe, ms                p50 /    p99 /     max")
+    print(f"  sample latency (arrival -> estimate) {_hist(session.sample_latency)}   ({session.sample_latency.n} lines)")
+    print(f"  keyframe solution latency           {_hist(session.solution_latency)}   (arrival -> solution)")
+    print(f"    update work (factors+solver+marg.) {_hist(session.latency)}")
+    print(f"    solver + marginals                 {_hist(session.solver_latency)}")
+    print(f"  CPU time of the update              {_pct(timed.cpu_core_s)}")
+    print(f"  CPU time of the per-sample step     {_pct(emit_cpu)}")
+    print(f"  counters: {'equal to' if counters_ok else 'DIFFERENT FROM'} the injected faults "
+          f"({', '.join(f'{k} {got[k]}' for k in keys)}; injected {', '.join(f'{k} {inj[k]}' for k in keys)}); "
+          f"late updates {summary.late_updates}, late lines {summary.late_messages}")
+    print(f"  recording: {n_rows if path else 'NO FILE'} /fusion/imu rows ({summary.samples} per-sample estimates, "
+          f"{summary.updates} keyframes); fusion run on it: exit {rc}")
+    return {"sample": session.sample_latency, "solution": session.solution_latency, "update": session.latency,
+            "counters_ok": counters_ok, "rerun_rc": rc, "n_mag": 20}
 
 
 def _pct(x_s, skip: int = 0) -> str:
@@ -225,10 +316,22 @@ def main(argv=None) -> int:
     ap.add_argument("--serial-speed", default="max",
                     help="replay speed of the serial stream: max or a factor (1: real time)")
     ap.add_argument("--orbit-s", type=float, default=3600.0, help="orbit stream, simulated s (default 3600; 0: skip)")
+    ap.add_argument("--paced-s", type=float, default=None,
+                    help="paced serial session through a pty, real-time s (default 600, --quick 60; 0: skip)")
+    ap.add_argument("--quick", action="store_true", help="short defaults: paced 60 s, serial 60 s, orbit 600 s")
     ap.add_argument("--profile", action="store_true", help="cProfile of the updates (top functions by own time)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.serial_s = min(args.serial_s, 60.0)
+        args.orbit_s = min(args.orbit_s, 600.0)
+    paced_s = (60.0 if args.quick else 600.0) if args.paced_s is None else args.paced_s
     print(f"bench_live_latency: {machine()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     results = {}
+    paced = None
+    if paced_s > 0:
+        import tempfile
+        with tempfile.TemporaryDirectory() as tmp:
+            paced = paced_session(paced_s, tmp)
     if args.serial_s > 0:
         meas, config = serial_case(args.serial_s)
         speed = None if args.serial_speed == "max" else float(args.serial_speed)
@@ -236,6 +339,15 @@ def main(argv=None) -> int:
     if args.orbit_s > 0:
         meas, config = orbit_case(args.orbit_s)
         results["orbit"] = (config, run_stream("orbit --speed max", meas, config, None, args.profile))
+    if paced is not None:
+        from fusion.live.serial import open_serial_source  # noqa: F401  (the paced session's configuration)
+        meas, config = serial_case(60.0)
+        load0 = _load()
+        base = bare_gtsam_baseline(config, 600, 20)
+        print(f"\nbaseline for paced: bare GTSAM fixed-lag update of the same shape, back to back (600 updates, 20 "
+              f"MagFactor1 each, lag {config.lag_s:g} s); load average {load0:.2f} -> {_load():.2f}")
+        print(f"  wall, ms p50 / p99 / max       {_pct(base['wall_s'], 1)}")
+        print(f"  CPU,  ms p50 / p99 / max       {_pct(base['cpu_s'], 1)}")
     for name, (config, r) in results.items():
         n = min(len(r["lat_s"]), 2000)
         load0 = _load()

@@ -117,8 +117,9 @@ def test_max_speed_replay_equals_fixed_lag_run(orbit_log, tmp_path, capsys):
 ])
 def test_live_session_equals_the_batch_filtered_estimate(scenario, duration_s, keyframe_dt_s, estimator, tmp_path):
     meas = simulate(scenario, duration_s=duration_s, seed=4)
-    # rest detection needs a run of still keyframes (factors/rest.py); the live stream does not add rest
-    # factors yet, so the batch side runs without them here (lab-turn starts still)
+    # rest detection (factors/rest.py) needs a run of still keyframes: live, a run's first intervals get
+    # their factors in a later update (tests/test_live_samples.py), so the filtered estimate there is not
+    # the batch's; both run without it here (lab-turn starts still)
     config = config_from_profiles(get_gyro_profile("mpu6050"), get_mag_profile("hmc5883l"), 100.0,
                                   frame=default_frame(meas), lag_s=LAG_S, keyframe_dt_s=keyframe_dt_s,
                                   rest_detection=False)

@@ -35,6 +35,8 @@ class Update:
     mag_t_ns: Optional[int] = None          # latest magnetometer epoch of the update
     b_meas_body_T: Optional[np.ndarray] = None
     b_pred_body_T: Optional[np.ndarray] = None
+    closing: bool = False                   # the segment's last keyframe, closed by a gyro gap or the end of the
+                                            # stream (known only then: its solution waited for it)
 
 
 class LiveEstimator:
@@ -333,7 +335,8 @@ class LiveEstimator:
                      R_ref_body=np.asarray(R), q_ref_body_wxyz=q, gyro_bias_body_rad_s=np.asarray(b),
                      cov_att_ref_rad2=np.asarray(P), cov_bias_rad2_s2=np.asarray(Pb), omega_body_rad_s=omega,
                      latency_s=latency_s, solver_latency_s=float(solver_s), n_mag=s1 - s0,
-                     mag_t_ns=mag[0], b_meas_body_T=mag[1], b_pred_body_T=mag[2])
+                     mag_t_ns=mag[0], b_meas_body_T=mag[1], b_pred_body_T=mag[2],
+                     closing=bool(p.closed and j == p.n_keyframes - 1))
         if j >= 1:
             p.forget_before(j)
         return upd

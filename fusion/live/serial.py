@@ -128,6 +128,10 @@ class SerialSource:
         self._lost_at: Optional[float] = None
         self._next_try = 0.0
         self._line_no = 0
+        self._reader: Optional[threading.Thread] = None
+        self._a = 0                               # start of the next block (host clock)
+        self._pending: deque = deque()            # stamped lines not handed over yet
+        self._last_handed = -1
         self.description = f"serial {port} ({parser.name} lines, {baud} baud, {self.period_s:g} s period)"
         n = 40
         g_t = self._utc0_ns + np.rint(np.arange(n) * self.period_s * 1e9).astype(np.int64)
@@ -242,52 +246,70 @@ class SerialSource:
                     pass
 
     def blocks(self) -> Iterator:
-        """Blocks [a, b) on the host clock: handed over as soon as lines arrived (b = the host clock then),
-        or empty after ``BLOCK_S`` without any (so the session sees time pass). A line stamped before a
-        block already handed over (stamped, not yet queued by the reader thread) goes into the next one,
-        its stamp moved up to that block's start (microseconds)."""
-        reader = threading.Thread(target=self._read_loop, name="fusion-live-serial", daemon=True)
-        reader.start()
-        a = self.now_ns()
-        last = -1
-        pending: deque = deque()
+        """``next_block`` for ever (the generator form of a live source); the reader stops when it is closed."""
         try:
             while True:
-                b = a + self.block_ns
-                wait_s = (b - self.now_ns()) * 1e-9 + HANDOVER_MARGIN_S
-                try:
-                    pending.append(self._q.get(timeout=wait_s) if wait_s > 0 else self._q.get_nowait())
-                except queue.Empty:
-                    pass
-                while True:
-                    try:
-                        pending.append(self._q.get_nowait())
-                    except queue.Empty:
-                        break
-                for item in pending:
-                    if isinstance(item, BaseException):
-                        raise item
-                if pending:                       # lines: hand them over now
-                    b = min(b, max(self.now_ns(), max(int(x[0]) for x in pending), a) + 1)
-                t, w, m = [], [], []
-                while pending and pending[0][0] < b:
-                    ti, wi, bi = pending.popleft()
-                    last = max(int(ti), last + 1, a)
-                    t.append(last), w.append(wi), m.append(bi)
-                b = max(b, last + 1)              # stamps moved up to the start stay inside
-                t = np.array(t, dtype=np.int64)
-                w = np.array(w, dtype=float).reshape(-1, 3)
-                m = np.array(m, dtype=float).reshape(-1, 3)
-                if self.keep_measurements and len(t):
-                    self._rec_t.append(t), self._rec_w.append(w), self._rec_b.append(m)
-                blk = Block(a, b, t, w, t.copy(), m)
-                if self.config is not None:
-                    blk.b_ref_T = np.repeat(self._reference_at(a)[None, :], len(t), axis=0)
-                yield blk
-                a = b
+                yield self.next_block()
         finally:
-            self._stop.set()
-            reader.join(timeout=5.0)
+            self.close()
+
+    def next_block(self, timeout: Optional[float] = None):
+        """The next block [a, b) on the host clock: handed over as soon as lines arrived (b = the host clock
+        then), or empty after ``BLOCK_S`` without any (so the session sees time pass); ``timeout`` s passed
+        before either: ``fusion.live.sources.NOT_YET``. The session calls it from its own thread (no
+        prefetch thread between the reader and the estimator). A line stamped before a block already handed
+        over (stamped, not yet queued by the reader thread) goes into the next one, its stamp moved up to
+        that block's start (microseconds)."""
+        from fusion.live.sources import NOT_YET
+        if self._reader is None:
+            self._reader = threading.Thread(target=self._read_loop, name="fusion-live-serial", daemon=True)
+            self._reader.start()
+            self._a = self.now_ns()
+        a, pending = self._a, self._pending
+        b = a + self.block_ns
+        wait_s = (b - self.now_ns()) * 1e-9 + HANDOVER_MARGIN_S
+        early = timeout is not None and timeout < wait_s
+        if early:
+            wait_s = timeout
+        try:
+            pending.append(self._q.get(timeout=wait_s) if wait_s > 0 else self._q.get_nowait())
+        except queue.Empty:
+            if early and not pending:
+                return NOT_YET
+        while True:
+            try:
+                pending.append(self._q.get_nowait())
+            except queue.Empty:
+                break
+        for item in pending:
+            if isinstance(item, BaseException):
+                raise item
+        if pending:                               # lines: hand them over now
+            b = min(b, max(self.now_ns(), max(int(x[0]) for x in pending), a) + 1)
+        t, w, m = [], [], []
+        last = self._last_handed
+        while pending and pending[0][0] < b:
+            ti, wi, bi = pending.popleft()
+            last = max(int(ti), last + 1, a)
+            t.append(last), w.append(wi), m.append(bi)
+        self._last_handed = last
+        b = max(b, last + 1)                      # stamps moved up to the start stay inside
+        t = np.array(t, dtype=np.int64)
+        w = np.array(w, dtype=float).reshape(-1, 3)
+        m = np.array(m, dtype=float).reshape(-1, 3)
+        if self.keep_measurements and len(t):
+            self._rec_t.append(t), self._rec_w.append(w), self._rec_b.append(m)
+        blk = Block(a, b, t, w, t.copy(), m)
+        if self.config is not None:
+            blk.b_ref_T = np.repeat(self._reference_at(a)[None, :], len(t), axis=0)
+        self._a = b
+        return blk
+
+    def close(self) -> None:
+        """Stop the reader thread (it closes the port)."""
+        self._stop.set()
+        if self._reader is not None:
+            self._reader.join(timeout=5.0)
 
     def _reference_at(self, t_ns: int) -> np.ndarray:
         """The IGRF reference at the site, computed once an hour (``REFERENCE_EVERY_S``): at a fixed

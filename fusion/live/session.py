@@ -44,6 +44,29 @@ class StopRequest:
         return self.event.is_set()
 
 
+class _Polled:
+    """A live source's blocks taken in the session's thread (``source.next_block(timeout)``): a board's lines
+    reach the estimator with one thread hop (its reader's queue), not two; ``_Prefetch``'s interface."""
+
+    def __init__(self, source):
+        self.source = source
+
+    def get(self, give_up, timeout: Optional[float] = None):
+        t_end = None if timeout is None else time.perf_counter() + timeout
+        while True:
+            left = 0.1 if t_end is None else min(0.1, max(t_end - time.perf_counter(), 0.0))
+            blk = self.source.next_block(timeout=left)
+            if blk is not NOT_YET:
+                return blk
+            if give_up():
+                return _END
+            if t_end is not None and time.perf_counter() >= t_end:
+                return NOT_YET
+
+    def close(self) -> None:
+        self.source.close()
+
+
 class LiveSession:
     """The real-time loop: deliver messages on schedule, run every update, feed the sinks.
 
@@ -68,6 +91,7 @@ class LiveSession:
         self.last_sample: Optional[SampleRows] = None
         self.samples = 0
         self.catch_up_samples = 0
+        self.closing_updates = 0
         self._deliveries: deque = deque()            # (newest stamp, wall time) of each delivery, at --speed max
         self._starved = False                        # the current block is used up, the next one not here yet
         self.truth = _TruthWindow()
@@ -236,7 +260,9 @@ class LiveSession:
             else:
                 self.latency.add(upd.latency_s)
                 self.solver_latency.add(upd.solver_latency_s)
-                if not self._catching_up:
+                if upd.closing:                 # closed by a gap / the end: waited for it, counted apart
+                    self.closing_updates += 1
+                elif not self._catching_up:
                     self.solution_latency.add(max(now - self.arrival_s(upd.data_t_ns, now), 0.0))
                 if self._catching_up:
                     self.catch_up_updates += 1
@@ -353,7 +379,10 @@ class LiveSession:
         it ends. Leaving the loop early stops the source (no final summary, no flush of the smoother)."""
         opt = self.options
         self._wall0 = time.perf_counter()
-        self._pf = _Prefetch(_with_reference(self.source.blocks(), self.source.position, self.config))
+        if hasattr(self.source, "next_block"):     # a board: polled from this thread, no prefetch hop
+            self._pf = _Polled(self.source)
+        else:
+            self._pf = _Prefetch(_with_reference(self.source.blocks(), self.source.position, self.config))
         reason = None
         try:
             self._load_next_block()
@@ -427,7 +456,7 @@ class LiveSession:
             behind_episodes=self.behind_episodes, max_behind_s=self.max_behind_s, messages=self.messages,
             dropped=self.dropped(), latency=self.latency.summary_ms(), solver_latency=self.solver_latency.summary_ms(),
             sample_latency=self.sample_latency.summary_ms(), solution_latency=self.solution_latency.summary_ms(),
-            samples=self.samples, catch_up_samples=self.catch_up_samples,
+            samples=self.samples, catch_up_samples=self.catch_up_samples, closing_updates=self.closing_updates,
             align_ms=self.align_ms, alignment_method=None if al is None else al.method, final=self.last, truth=truth,
             gated=self.gated())
 

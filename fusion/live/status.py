@@ -136,6 +136,7 @@ class LiveSummary:
     solution_latency: Optional[dict] = None   # arrival of a keyframe's closing sample -> the keyframe solution
     samples: int = 0                          # per-sample estimates emitted
     catch_up_samples: int = 0                 # of which during the post-alignment catch-up (not in the latency)
+    closing_updates: int = 0                  # keyframes closed by a gyro gap or the end (not in the latency)
 
     def as_dict(self) -> dict:
         """The fields as a dict, the final update as its state (time, attitude, bias, covariances)."""
@@ -167,7 +168,9 @@ class LiveSummary:
                                            f"per-sample estimate)" + (f"; {self.catch_up_samples} more in the "
                                                                       f"catch-up" if self.catch_up_samples else "")))
         if kfs and kfs["updates"]:
-            rows.append(("solution latency", f"{_pcts(kfs)} (arrival of a keyframe's last sample -> its solution)"))
+            rows.append(("solution latency", f"{_pcts(kfs)} (arrival of a keyframe's last sample -> its solution)"
+                                             + (f"; {self.closing_updates} keyframes closed by a gap or the end "
+                                                f"apart" if self.closing_updates else "")))
         if lat["updates"]:
             rows.append(("update latency", f"{_pcts(lat)} over {lat['updates']} updates (factors + solver + "
                                            f"marginals)"))
