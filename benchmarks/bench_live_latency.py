@@ -17,11 +17,15 @@ then the counters against what the board injected, and ``fusion run`` on the rec
 Two more streams through ``fusion.live.LiveSession`` at full speed (no dashboard):
 
 - ``serial``: the thesis board as ``fusion live --serial`` sees it: ``lab-static`` at 20 Hz gyro and
-  magnetometer, the z rate filled with 0 (``--gyro-z-fill 0``), a ground site, the model numbers and the
+  magnetometer, the z rate filled with 0 (``--gyro-z-fill 0``), no accelerometer (the firmware prints none), a ground site, the model numbers and the
   alignment window of ``fusion.live.serial.open_serial_source``. Replayed at ``--serial-speed`` (default
   max: the update work is the same as in real time, a real-time run takes the stream's duration);
 - ``orbit``: ``fusion live LOG --speed max`` on a simulated orbit (100 Hz gyro, 10 Hz magnetometer), the
-  model numbers of ``fusion run``'s setup for that log.
+  model numbers of ``fusion run``'s setup for that log; and the same paced at 1x (``--orbit-paced-s``).
+
+At ``--speed max`` the stream is delivered 1 s at a time: a sample's latency runs from its delivery, so the
+samples after a keyframe in the same delivery wait for that keyframe's update (their p50 is about an
+update); paced, each message is delivered when due and its latency runs from then.
 
 For each: per update (keyframe) the wall-clock latency the session measures (``Update.latency_s``: factors +
 solver + estimate + marginals), the solver part alone (``Update.solver_latency_s``) and the process's CPU
@@ -213,7 +217,8 @@ def serial_case(duration_s: float, seed: int = 9):
     omega = np.array(meas.omega_body_rad_s)
     omega[:, 2] = 0.0                                  # --gyro-z-fill 0: the firmware prints no z rate
     site = Site(*SITE) if meas.site is None else meas.site
-    meas = dataclasses.replace(meas, omega_body_rad_s=omega, site=site)
+    # the thesis board's lines carry no accelerometer: none here either (and so no rest factors)
+    meas = dataclasses.replace(meas, omega_body_rad_s=omega, site=site, accel_body_m_s2=None)
     # the serial source's position record: the site and the board's sensor profile, no data (fusion/live/serial.py)
     n = 40
     g_t = meas.gyro_t_ns[:n]
@@ -250,6 +255,9 @@ def run_stream(name: str, meas, config, speed, profile: bool) -> dict:
           f"{'max' if speed is None else f'{speed:g}x'}; wall {wall:.1f} s, process CPU {cpu:.1f} s; "
           f"load average {load0:.2f} -> {load1:.2f}")
     print("  per update, ms                      p50 /    p99 /     max")
+    print(f"  sample latency (per gyro sample) {_hist(session.sample_latency)}   (delivery -> per-sample estimate, "
+          f"{session.sample_latency.n} samples)")
+    print(f"  keyframe solution latency      {_hist(session.solution_latency)}   (delivery -> solution)")
     print(f"  latency (wall, session's)      {_pct(sink.lat_s)}")
     print(f"  solver + marginals (wall)      {_pct(sink.solver_s)}")
     print(f"  CPU time of the update         {_pct(timed.cpu_core_s)}   (the latency's span)")
@@ -318,13 +326,18 @@ def main(argv=None) -> int:
     ap.add_argument("--orbit-s", type=float, default=3600.0, help="orbit stream, simulated s (default 3600; 0: skip)")
     ap.add_argument("--paced-s", type=float, default=None,
                     help="paced serial session through a pty, real-time s (default 600, --quick 60; 0: skip)")
-    ap.add_argument("--quick", action="store_true", help="short defaults: paced 60 s, serial 60 s, orbit 600 s")
+    ap.add_argument("--orbit-paced-s", type=float, default=None,
+                    help="the orbit paced at 1x (100 Hz gyro), s of stream (default 300, --quick 150; the first "
+                         "~100 s align; 0: skip)")
+    ap.add_argument("--quick", action="store_true",
+                    help="short defaults: paced 60 s, serial 60 s, orbit 600 s, orbit paced 150 s")
     ap.add_argument("--profile", action="store_true", help="cProfile of the updates (top functions by own time)")
     args = ap.parse_args(argv)
     if args.quick:
         args.serial_s = min(args.serial_s, 60.0)
         args.orbit_s = min(args.orbit_s, 600.0)
     paced_s = (60.0 if args.quick else 600.0) if args.paced_s is None else args.paced_s
+    orbit_paced_s = (150.0 if args.quick else 300.0) if args.orbit_paced_s is None else args.orbit_paced_s
     print(f"bench_live_latency: {machine()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     results = {}
     paced = None
@@ -339,6 +352,10 @@ def main(argv=None) -> int:
     if args.orbit_s > 0:
         meas, config = orbit_case(args.orbit_s)
         results["orbit"] = (config, run_stream("orbit --speed max", meas, config, None, args.profile))
+    if orbit_paced_s > 0:
+        meas, config = orbit_case(orbit_paced_s)
+        results["orbit paced"] = (config, run_stream("orbit paced at 1x (a 100 Hz gyro line every 10 ms)", meas,
+                                                     config, 1.0, False))
     if paced is not None:
         from fusion.live.serial import open_serial_source  # noqa: F401  (the paced session's configuration)
         meas, config = serial_case(60.0)

@@ -130,6 +130,12 @@ def _check_session(meas, board, out, text):
     assert len(got.gyro_t_ns) == inj["lines_sent_whole"] and got.site is not None
     assert np.all(np.diff(got.gyro_t_ns) > 0)
     est = read_fused(out)
+    # the per-sample estimate: a /fusion/imu row at every line after each alignment (20 a keyframe of 1 s;
+    # the two 5 s alignment windows have none), the keyframes' rows among them
+    n_kf = len(est.diagnostics["epoch_t_ns"])
+    assert np.isin(est.diagnostics["epoch_t_ns"], est.t_ns).all()
+    assert 19 * (n_kf - 2) <= len(est.t_ns) <= inj["lines_sent_whole"], (len(est.t_ns), n_kf)
+    assert "sample latency" in text and "solution latency" in text
     R_true = Rotation.from_quat(meas.truth.q_ref_body_wxyz[-1][[1, 2, 3, 0]]).as_matrix()
     R_est = Rotation.from_quat(est.q_ref_body_wxyz[-1][[1, 2, 3, 0]]).as_matrix()
     b_ref = np.asarray(meas.truth.b_ref_T[-1]) if meas.truth.b_ref_T is not None else None
@@ -175,10 +181,14 @@ def test_ten_minute_serial_session_latency(tmp_path, capsys):
               disconnect_s=2.0, jitter_s=0.005, seed=5)
     meas, board, out, text = _run_session(tmp_path, capsys, 600.0, kw, seed=9)
     _check_session(meas, board, out, text)
-    m = re.search(r"update latency\s+p50 ([\d.]+) ms, p95 ([\d.]+) ms, p99 ([\d.]+) ms", text)
-    p99_ms = float(m.group(3))
-    print(f"10-minute serial session: update latency p50 {m.group(1)} ms, p99 {p99_ms} ms")
-    assert p99_ms <= 2.0
+    p99 = {}
+    for name in ("sample", "solution", "update"):
+        m = re.search(name + r" latency\s+p50 ([\d.]+) ms, p95 ([\d.]+) ms, p99 ([\d.]+) ms", text)
+        p99[name] = float(m.group(3))
+        print(f"10-minute serial session: {name} latency p50 {m.group(1)} ms, p99 {m.group(3)} ms")
+    # the targets of issues #18 (an estimate p99 <= 2 ms after its data, the solver inside) and #17 (the
+    # per-sample estimate p99 <= 0.2 ms after its line), wall clock: a loaded machine misses them
+    assert p99["solution"] <= 2.0 and p99["sample"] <= 0.2, p99
 
 
 # ----------------------------------------------------------------------------- bad input

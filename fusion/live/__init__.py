@@ -55,6 +55,38 @@ is measured and reported: "update latency" = factors + solver + reading the esti
 marginals, wall clock, from the moment the keyframe's data is complete ("solver alone" is the
 IncrementalGraph's own timing of the solver part; the IGRF reference is computed ahead, see above).
 
+Rest: on the ground with an accelerometer (``config.rest_detection``), still intervals get the batch's
+zero-rotation factors (``factors/rest.py``) by the batch's own test (``fusion.estimators.stillness``), decided
+causally: a run of still intervals is known once ``stillness.MIN_RUN_INTERVALS`` long, so its first intervals'
+factors join that later update (the set of intervals is the batch's; the filtered estimate at a run's first
+intervals is not). A board without an accelerometer (the thesis firmware prints none) gets none.
+
+The per-sample estimate and what "latency" means
+------------------------------------------------
+Every gyro sample yields an estimate at once (``fusion.live.propagate``): R_ref_body carried from the
+newest keyframe solution with the bias-corrected gyro, its covariance grown by the gyro noise
+(``SampleRows``; sinks with ``on_samples``). The sample that closes a keyframe gets its prediction first;
+the keyframe's solution follows and replaces it (in a ``--record`` file the row at a keyframe stamp is the
+solution's, bit for bit), and the next samples are carried from it. So the session handles, per delivery:
+the messages, the per-sample estimates of the new gyro samples (up to the next keyframe to solve), then
+each keyframe update followed by the samples after it. Latencies, all wall clock from the message's
+ARRIVAL (a board's line: its host-clock stamp taken by the reader thread; a paced replay: when the message
+was due; ``--speed max``: when it was delivered):
+
+- sample latency: arrival -> the per-sample estimate handed to the sinks (what the user sees);
+- solution latency: arrival of the message that closes a keyframe -> its solution (the solver's time is
+  inside it, never hidden); keyframes closed by a gyro gap or the end of the stream (known only then)
+  are counted apart;
+- update latency: the update's own work (factors + solver + estimate + marginals) and, inside it, the
+  solver part ("solver alone").
+
+gtsam holds the interpreter lock through ``update`` and ``marginalCovariance`` (measured: a thread running
+Levenberg-Marquardt on a 30,000-key graph left the main thread 83 wake-ups in 0.76 s, gaps up to 52 ms),
+so a solver thread would not free the line path; the ordering above keeps the solver off it instead: at
+20 Hz (a line every 50 ms) an update of a few ms ends before the next line. A board's lines are handed to
+the session as they arrive (``SerialSource.next_block``, polled from the session's thread) and gtsam, the
+graph modules and the numba kernels are loaded before the port opens (``estimator.warm_up``).
+
 Real-time discipline
 --------------------
 Message i is due at wall time ``start + (t_i - t_first) / speed``. Nothing is skipped and the
@@ -93,8 +125,8 @@ Stopping
 Ctrl-C (SIGINT) or SIGTERM stops cleanly: the data that arrived is processed (if the alignment was
 still waiting, it aligns on what it has, as the batch estimators would on a log ending there; a
 second Ctrl-C skips this), the ``--record`` file is finished (``logs.writer.FusedStreamWriter``: renamed into place,
-complete and readable by ``logs.reader.read_fused``), the final summary prints (latency p50 / p95 /
-p99 / max, updates, late and dropped messages) and the exit status is 0.
+complete and readable by ``logs.reader.read_fused``), the final summary prints (sample, solution and
+update latency p50 / p95 / p99 / max, updates, late and dropped messages) and the exit status is 0.
 
 Dashboard: a rich ``Live`` table when stdout is a TTY (4 refreshes a second), otherwise one plain
 line every ``PLAIN_EVERY_S`` = 10 s of stream time (at most one a second of wall time): attitude
@@ -113,7 +145,9 @@ topics with the same names, ROS 2 types and bytes (``logs.writer.fused_messages`
 the reference frame (``eci`` for an orbit, ``ned`` or ``enu`` on the ground): ``body`` is the estimate
 and ``body_truth`` the truth (when the stream has it), both on ``/tf``.
 
-Topics (log time = the stream's stamp, ns since the epoch), one message each per update:
+Topics (log time = the stream's stamp, ns since the epoch), one message each per update, and ``/tf``,
+``/fusion/imu``, ``/fusion/attitude_sigma_ref`` and the bias topics (the solution's bias, held) also at every
+gyro sample (the per-sample estimate):
 
 - ``/tf`` tf2_msgs/TFMessage ``<frame>`` -> ``body`` (q_ref_body) and, with truth, ``<frame>`` -> ``body_truth``;
 - ``/fusion/imu``, ``/fusion/gyro_bias``, ``/fusion/gyro_bias_sigma`` (rad/s, body),
@@ -127,7 +161,8 @@ Topics (log time = the stream's stamp, ns since the epoch), one message each per
 
 Modules
 -------
-``problem`` (``StreamProblem``), ``estimator`` (``LiveEstimator``, ``Update``), ``sources`` (``LogReplay``,
+``problem`` (``StreamProblem``), ``estimator`` (``LiveEstimator``, ``Update``, live rest detection),
+``propagate`` (the per-sample estimate), ``sources`` (``LogReplay``,
 ``StreamReplay``, ``OrbitStream``, the prefetch thread), ``serial`` (a board on a serial port), ``status``
 (``LiveOptions``, ``LiveStatus``, ``LiveSummary``, latency), ``session`` (``LiveSession``, ``open_source``),
 ``recorder`` (``Recorder``: streamed, with the diagnostic topics), ``sinks`` (dashboards, ``FoxglovePublisher``). The
