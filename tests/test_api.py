@@ -1,6 +1,7 @@
 """The library face (fusion/api.py): a Python user gets exactly what `fusion run` gives."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -67,6 +68,10 @@ def test_live_iterator_yields_what_fusion_live_records(tmp_path, capsys):
     assert session.summary is None                     # nothing has run yet: the iterator drives the session
     ups = list(session)
     want = read_fused(rec)
+    at = np.isin(want.t_ns, want.diagnostics["epoch_t_ns"])     # the keyframes among the per-sample rows
+    want = dataclasses.replace(want, t_ns=want.t_ns[at], q_ref_body_wxyz=want.q_ref_body_wxyz[at],
+                               gyro_bias_body_rad_s=want.gyro_bias_body_rad_s[at], cov_att_rad2=want.cov_att_rad2[at],
+                               cov_bias_rad2_s2=want.cov_bias_rad2_s2[at], omega_body_rad_s=None)
     np.testing.assert_array_equal([u.t_ns for u in ups], want.t_ns)
     np.testing.assert_array_equal([u.q_ref_body_wxyz for u in ups], want.q_ref_body_wxyz)
     np.testing.assert_array_equal([u.gyro_bias_body_rad_s for u in ups], want.gyro_bias_body_rad_s)

@@ -71,8 +71,14 @@ def test_run_stream_equals_the_fixed_lag_run(logs_, tmp_path, capsys):
                  "--json", str(tmp_path / "b.json")]) == 0
     capsys.readouterr()
     a, b = read_fused(tmp_path / "a.mcap"), read_fused(tmp_path / "b.mcap")
-    # the in-memory run writes an attitude at every gyro sample; its rows at the streamed run's epochs
-    # (the keyframes) are the epochs' estimates themselves
+    # both write an attitude at every gyro sample (the in-memory run blends the smoothed keyframes, the
+    # streamed one carries the gyro forward from each: fusion/live/propagate.py); their rows at the
+    # streamed run's epochs (the keyframes) are the epochs' estimates themselves
+    assert len(b.t_ns) == len(a.t_ns)
+    ep = np.isin(b.t_ns, b.diagnostics["epoch_t_ns"])
+    b = dataclasses.replace(b, t_ns=b.t_ns[ep], q_ref_body_wxyz=b.q_ref_body_wxyz[ep],
+                            gyro_bias_body_rad_s=b.gyro_bias_body_rad_s[ep], cov_att_rad2=b.cov_att_rad2[ep],
+                            cov_bias_rad2_s2=b.cov_bias_rad2_s2[ep], omega_body_rad_s=None)
     at = np.isin(a.t_ns, b.t_ns)
     a = dataclasses.replace(a, t_ns=a.t_ns[at], q_ref_body_wxyz=a.q_ref_body_wxyz[at],
                             gyro_bias_body_rad_s=a.gyro_bias_body_rad_s[at], cov_att_rad2=a.cov_att_rad2[at],
