@@ -79,6 +79,25 @@ def test_line_clock_counts_drops_not_late_reads():
     assert clock.missed_disconnected == 40 and clock.dropped == 4
 
 
+def test_line_clock_a_host_stall_is_not_a_dropped_line():
+    # the host stalls (a loaded machine): three lines are read together 0.95 period after the third's slot,
+    # stamped back from the read (serial.py), so the first looks 0.95 period late (> the 0.9 tolerance);
+    # the next read's line comes on time, 0.05 period after the burst: the burst was a late read, not a drop
+    P = 50_000_000
+    clock = LineClock(0.05)
+    for k in range(100):
+        clock.arrive(k * P)
+    T = 102 * P + int(0.95 * P)
+    for i, t in enumerate((T - 2 * P, T - P, T)):
+        clock.arrive(t, same_read=i > 0)
+    for k in range(103, 200):
+        clock.arrive(k * P)
+    assert (clock.gaps, clock.dropped) == (0, 0)
+    for k in range(201, 300):                    # slot 200 really lost: still counted
+        clock.arrive(k * P)
+    assert (clock.gaps, clock.dropped) == (1, 1)
+
+
 def test_line_clock_reports_a_period_the_firmware_does_not_keep():
     clock = LineClock(0.05)
     for k in range(300):

@@ -86,9 +86,11 @@ class LiveEstimator:
         out["gyro_gap_restarts"] = self.gap_restarts
         return out
 
-    def add(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T) -> None:
+    def add(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T, on_gyro=None) -> None:
         """The messages of one delivery (every message stamped up to some time): gyro rows first (the first
-        sets t_0), then the magnetometer rows, then the keyframes they complete."""
+        sets t_0), then the magnetometer rows, then the keyframes they complete. ``on_gyro()`` is called
+        once the gyro rows are in, before the magnetometer's (the session's per-sample estimates: a line's
+        estimate does not wait for the magnetometer bookkeeping)."""
         if self._pending is not None:
             self._pending.append((gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T))
             return
@@ -119,19 +121,22 @@ class LiveEstimator:
             self.prob.counts["mag_in_gyro_gap"] = self.prob.counts.get("mag_in_gyro_gap", 0) + int((~mb & ~ma).sum())
             sl = lambda x, sel: None if x is None else np.asarray(x)[sel]
             self._add_now(g[:i], sl(omega_body_rad_s, slice(0, i)), sl(accel_body_m_s2, slice(0, i)),
-                          m[mb], sl(b_body_T, mb), sl(b_ref_T, mb))
+                          m[mb], sl(b_body_T, mb), sl(b_ref_T, mb), on_gyro)
             self._pending = [(g[i:], sl(omega_body_rad_s, slice(i, None)), sl(accel_body_m_s2, slice(i, None)),
                               m[ma], sl(b_body_T, ma), sl(b_ref_T, ma))]
             self._gap_s = (t_after - t_before) * 1e-9
             self._gap_at_ns = t_before
             return
-        self._add_now(gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T)
+        self._add_now(gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T, on_gyro)
 
-    def _add_now(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T) -> None:
+    def _add_now(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T,
+                 on_gyro=None) -> None:
         if len(gyro_t_ns):
             self._last_gyro_raw_ns = int(np.max(gyro_t_ns)) if self._last_gyro_raw_ns is None \
                 else max(self._last_gyro_raw_ns, int(np.max(gyro_t_ns)))
         self.prob.add_gyro(gyro_t_ns, omega_body_rad_s, accel_body_m_s2)
+        if on_gyro is not None and len(gyro_t_ns):
+            on_gyro()
         self.prob.add_mag(mag_t_ns, b_body_T, b_ref_T)
         self.prob.cut_keyframes()
 
@@ -189,6 +194,9 @@ class LiveEstimator:
         if self.loop is None or prop.k is None:
             return None
         j = prop.k + 1
+        if not p.closed:                    # keyframe j is gyro sample j * step (known before it is cut)
+            i_kf = j * p.step
+            return prop.carry(p, i_kf + 1, i_kf) if i_kf < p.gyro_t_ns.end else prop.carry(p, p.gyro_t_ns.end, None)
         if j < p.n_keyframes:
             i_kf = int(p.kf_gyro_idx[j])
             return prop.carry(p, i_kf + 1, i_kf)

@@ -39,30 +39,33 @@ class LineClock:
     def mark_disconnect(self) -> None:
         self._after_disconnect = True
 
-    def arrive(self, t_ns: int) -> int:
+    def arrive(self, t_ns: int, same_read: bool = False) -> int:
         """Count one well-formed line stamped ``t_ns``; returns the lines missed just before it (0 during
-        the first ``WARM_UP_LINES``, which set the period the rest is counted on, then are counted)."""
+        the first ``WARM_UP_LINES``, which set the period the rest is counted on, then are counted).
+        ``same_read``: the line came in the same read as the one before (a burst after the host stalled:
+        the stamps are spaced back from the read), so a gap seen in the burst can still be taken back by
+        the next read's line."""
         self.lines += 1
         if self._warm is not None:
-            self._warm.append((t_ns, self._after_disconnect))
+            self._warm.append((t_ns, self._after_disconnect, same_read))
             self._after_disconnect = False
             if len(self._warm) < WARM_UP_LINES:
                 return 0
             warm, self._warm = self._warm, None
-            self._check_period(np.diff([t for t, _ in warm]))
-            for t, away in warm:
+            self._check_period(np.diff([t for t, _, _ in warm]))
+            for t, away, same in warm:
                 self._after_disconnect = away
-                self._count(t)
+                self._count(t, same)
             return 0
-        return self._count(t_ns)
+        return self._count(t_ns, same_read)
 
-    def _count(self, t_ns: int) -> int:
+    def _count(self, t_ns: int, same_read: bool = False) -> int:
         if self._E is None:
             self._E, self._prev = float(t_ns), t_ns
             return 0
         P = self.period_ns
         x = (t_ns - self._E) / P
-        if x < EARLY and self._last_gap is not None:
+        if x < EARLY and self._last_gap is not None and not same_read:
             # a line this early after a "gap": the line before was read late (> LATE_TOLERANCE), not
             # preceded by lost ones; the gap is taken back
             kind, n = self._last_gap
@@ -71,7 +74,8 @@ class LineClock:
             else:
                 self.gaps -= 1
                 self.dropped -= n
-        self._last_gap = None
+        if not same_read:
+            self._last_gap = None
         m = max(1, math.floor(x + 1.0 - LATE_TOLERANCE))
         pred = self._E + m * P
         r = t_ns - pred

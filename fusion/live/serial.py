@@ -203,7 +203,7 @@ class SerialSource:
             t = t_arrival_ns - (len(ok) - 1 - i) * P        # read together: spaced back by the period
             t = max(t, self._last_stamp + 1)
             self._last_stamp = t
-            self.clock.arrive(t)
+            self.clock.arrive(t, same_read=i > 0)
             self.counters["lines_ok"] += 1
             self.counters["gyro_z_filled"] += int(p.gyro_z_filled)
             self._q.put((t, p.omega_body_rad_s, p.b_body_T))

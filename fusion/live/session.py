@@ -92,7 +92,7 @@ class LiveSession:
         self.samples = 0
         self.catch_up_samples = 0
         self.closing_updates = 0
-        self._deliveries: deque = deque()            # (newest stamp, wall time) of each delivery, at --speed max
+        self._deliveries: deque = deque(maxlen=4096)  # (newest stamp, wall time) of each delivery, at --speed max
         self._starved = False                        # the current block is used up, the next one not here yet
         self.truth = _TruthWindow()
         self.last: Optional[Update] = None
@@ -195,15 +195,17 @@ class LiveSession:
             g0, m0 = self._ig, self._im
             if g1 > g0 or m1 > m0:
                 acc = None if blk.accel_body_m_s2 is None else blk.accel_body_m_s2[g0:g1]
-                self.estimator.add(blk.gyro_t_ns[g0:g1], blk.omega_body_rad_s[g0:g1], acc,
-                                   blk.mag_t_ns[m0:m1], blk.b_body_T[m0:m1], blk.b_ref_T[m0:m1])
-                n = (g1 - g0) + (m1 - m0)
-                self.messages += n
                 self._last_stamp_ns = max(int(blk.gyro_t_ns[g1 - 1]) if g1 > g0 else -1,
                                           int(blk.mag_t_ns[m1 - 1]) if m1 > m0 else -1, self._last_stamp_ns or -1)
-                self._rate.append((now, n))
                 if self.options.speed is None:
                     self._deliveries.append((self._last_stamp_ns, now))
+                # the per-sample estimates go out as soon as the gyro rows are in (on_gyro)
+                self.estimator.add(blk.gyro_t_ns[g0:g1], blk.omega_body_rad_s[g0:g1], acc,
+                                   blk.mag_t_ns[m0:m1], blk.b_body_T[m0:m1], blk.b_ref_T[m0:m1],
+                                   on_gyro=self._emit_samples)
+                n = (g1 - g0) + (m1 - m0)
+                self.messages += n
+                self._rate.append((now, n))
                 while self._rate[0][0] < now - 2.0:        # bounded: the last two seconds only
                     self._rate.popleft()
                 if self.options.speed is not None:
