@@ -69,7 +69,9 @@ newest keyframe solution with the bias-corrected gyro, its covariance grown by t
 the keyframe's solution follows and replaces it (in a ``--record`` file the row at a keyframe stamp is the
 solution's, bit for bit), and the next samples are carried from it. So the session handles, per delivery:
 the messages, the per-sample estimates of the new gyro samples (up to the next keyframe to solve), then
-each keyframe update followed by the samples after it. Latencies, all wall clock from the message's
+each keyframe update followed by the samples after it (the estimates go out as soon as a delivery's gyro
+rows are in, before the magnetometer's bookkeeping; at ``--speed max`` a delivery ends at the sample that
+closes the next keyframe, so the samples after it are taken once its update is done). Latencies, all wall clock from the message's
 ARRIVAL (a board's line: its host-clock stamp taken by the reader thread; a paced replay: when the message
 was due; ``--speed max``: when it was delivered):
 

@@ -186,6 +186,14 @@ class LiveEstimator:
     def _propagator(self) -> Propagator:
         return Propagator(self.config.gyro_noise_density_rad_s_sqrt_hz, self.prob.delay_ns)
 
+    def gyro_rows_to_next_keyframe(self) -> Optional[int]:
+        """Gyro rows still to come up to and including the one that closes the next keyframe to solve (None
+        before the alignment, after the end or across a gap)."""
+        p = self.prob
+        if self.loop is None or self.prop.k is None or p.closed or self._pending is not None:
+            return None
+        return max((self.prop.k + 1) * p.step - (p.gyro_t_ns.end - 1), 1)
+
     def samples(self) -> Optional[SampleRows]:
         """The per-sample estimate (``fusion.live.propagate``) of every gyro sample received since the last
         call, up to and including the one that closes the next keyframe to solve (its solution then replaces

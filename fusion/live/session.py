@@ -79,7 +79,8 @@ class LiveSession:
         self.source = source
         self.options = options
         self.estimator = LiveEstimator(config, options.estimator, source.position)
-        self.estimator.warm_up()            # before the source starts: nothing loads while lines arrive
+        if hasattr(source, "arrival_s"):    # a board: nothing loads while its lines arrive (a replay just waits)
+            self.estimator.warm_up()
         self.config = self.estimator.config
         self.sinks = list(sinks)
         self.stop = stop or StopRequest()
@@ -187,12 +188,21 @@ class LiveSession:
     def _deliver(self, target_ns: int, now: float) -> bool:
         """Hand every message stamped <= target_ns to the estimator, loading blocks the source has ready;
         False when a block is used up and the next one is not there yet (the loop waits for it after the
-        per-sample estimates and the updates of what was delivered)."""
+        per-sample estimates and the updates of what was delivered). At --speed max a delivery ends at the
+        gyro sample that closes the next keyframe (``self._reached_ns``): the samples after it are taken once
+        its update is done, as a paced stream would have them."""
+        self._reached_ns = target_ns
+        n_left = self.estimator.gyro_rows_to_next_keyframe() if self.options.speed is None else None
         while self._block is not None:
             blk = self._block
             g1 = int(np.searchsorted(blk.gyro_t_ns, target_ns, side="right"))
-            m1 = int(np.searchsorted(blk.mag_t_ns, target_ns, side="right"))
             g0, m0 = self._ig, self._im
+            if n_left is not None and g1 - g0 >= n_left > 0:
+                g1 = g0 + n_left
+                target_ns = self._reached_ns = int(blk.gyro_t_ns[g1 - 1])
+            m1 = int(np.searchsorted(blk.mag_t_ns, target_ns, side="right"))
+            if n_left is not None:
+                n_left -= g1 - g0
             if g1 > g0 or m1 > m0:
                 acc = None if blk.accel_body_m_s2 is None else blk.accel_body_m_s2[g0:g1]
                 self._last_stamp_ns = max(int(blk.gyro_t_ns[g1 - 1]) if g1 > g0 else -1,
@@ -408,7 +418,7 @@ class LiveSession:
                     complete = not self._starved
                     if target > self._horizon_ns:
                         complete = self._deliver(target, now)
-                        self._horizon_ns = target
+                        self._horizon_ns = self._reached_ns
                     self._emit_samples()
                     n_updates = 0
                     for upd in self._handle(self.estimator.updates(stop=self.stop.is_set)):
