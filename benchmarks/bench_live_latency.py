@@ -357,7 +357,6 @@ def main(argv=None) -> int:
         results["orbit paced"] = (config, run_stream("orbit paced at 1x (a 100 Hz gyro line every 10 ms)", meas,
                                                      config, 1.0, False))
     if paced is not None:
-        from fusion.live.serial import open_serial_source  # noqa: F401  (the paced session's configuration)
         meas, config = serial_case(60.0)
         load0 = _load()
         base = bare_gtsam_baseline(config, 600, 20)
