@@ -159,10 +159,11 @@ def paced_session(duration_s: float, tmp: str) -> dict:
     emit = session._emit_samples
     emit_cpu: list = []
 
-    def timed_emit():
-        c0 = time.thread_time()
+    def timed_emit():                          # the calls that emitted estimates (not the empty ones)
+        n0, c0 = session.samples, time.thread_time()
         emit()
-        emit_cpu.append(time.thread_time() - c0)
+        if session.samples > n0:
+            emit_cpu.append(time.thread_time() - c0)
     session._emit_samples = timed_emit
     load0, wall0, cpu0 = os.getloadavg(), time.perf_counter(), time.process_time()
     board.start()
@@ -182,7 +183,7 @@ def paced_session(duration_s: float, tmp: str) -> dict:
     with contextlib.redirect_stdout(io.StringIO()):
         rc = cli_main(["run", path, "-o", rerun, "--estimator", "fixed-lag"]) if path else -1
     n_rows = len(read_fused(path).t_ns) if path else 0
-    emit_cpu = [x for x in emit_cpu if x > 0] or [0.0]
+    emit_cpu = emit_cpu or [0.0]
     print(f"\npaced: fusion live --serial through a pty, {meas.source} lines at 20 Hz, real time, {duration_s:g} s; "
           f"{summary.updates} updates, {summary.samples} per-sample estimates; wall {wall:.1f} s, process CPU "
           f"{cpu:.1f} s; load average {load0[0]:.2f} {load0[1]:.2f} -> {load1[0]:.2f} {load1[1]:.2f}")
