@@ -164,7 +164,7 @@ gyro sample (the per-sample estimate):
 Modules
 -------
 ``problem`` (``StreamProblem``), ``estimator`` (``LiveEstimator``, ``Update``, live rest detection),
-``propagate`` (the per-sample estimate), ``sources`` (``LogReplay``,
+``propagate`` (the per-sample estimate; its compiled loop in ``propagate_kernel``), ``sources`` (``LogReplay``,
 ``StreamReplay``, ``OrbitStream``, the prefetch thread), ``serial`` (a board on a serial port), ``status``
 (``LiveOptions``, ``LiveStatus``, ``LiveSummary``, latency), ``session`` (``LiveSession``, ``open_source``),
 ``recorder`` (``Recorder``: streamed, with the diagnostic topics), ``sinks`` (dashboards, ``FoxglovePublisher``). The

@@ -13,7 +13,8 @@ the sample that closes keyframe k+1 the prediction is emitted first (the line's 
 solver runs) and the keyframe solution then replaces it (``SampleRows.at_keyframe``; the recorder keeps the
 solution's row there, so the written per-sample rows equal the keyframe estimates at the keyframes).
 
-Written by hand: it is a loop over samples carrying one quaternion (numba, ``fusion.estimators.jit``), the
+Written by hand: it is a loop over samples carrying one quaternion, compiled with numba
+(``fusion.live.propagate_kernel``, imported on first use so that ``fusion --help`` loads no numba), on the
 scalar kernels of the MEKF (``mekf_kernels``) so that the rotation step is the dense output's own.
 """
 from __future__ import annotations
@@ -23,23 +24,6 @@ from typing import Optional
 
 import numpy as np
 
-from fusion.estimators.jit import maybe_njit
-from fusion.estimators.mekf_kernels import quat_multiply, so3_coefficients
-
-
-@maybe_njit
-def _carry(q, omega, gyro_t_ns, bias, out_q):
-    """out_q[j]: q (the attitude at gyro_t_ns[0]) carried to gyro_t_ns[j+1] with the rate omega[j] - bias
-    held over [gyro_t_ns[j], gyro_t_ns[j+1]); q is updated in place."""
-    n = out_q.shape[0]
-    for j in range(n):
-        dt = (gyro_t_ns[j + 1] - gyro_t_ns[j]) * 1e-9
-        px = (omega[j, 0] - bias[0]) * dt
-        py = (omega[j, 1] - bias[1]) * dt
-        pz = (omega[j, 2] - bias[2]) * dt
-        s, c, d, hs, hc = so3_coefficients(px * px + py * py + pz * pz)
-        quat_multiply(q, hc, hs * px, hs * py, hs * pz, False)
-        out_q[j] = q
 
 
 @dataclass(frozen=True)
@@ -82,6 +66,7 @@ class Propagator:
     @staticmethod
     def warm_up() -> None:
         """Compile (or load from numba's disk cache) the kernel now, not at the first sample."""
+        from fusion.live.propagate_kernel import carry as _carry
         _carry(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros((1, 3)), np.array([0, 1], dtype=np.int64), np.zeros(3),
                np.empty((1, 4)))
 
@@ -98,6 +83,7 @@ class Propagator:
         w = np.ascontiguousarray(prob.omega[i0:i_end - 1])
         n = i_end - 1 - i0
         q_out = np.empty((n, 4))
+        from fusion.live.propagate_kernel import carry as _carry
         _carry(self.q, w, t, self.bias, q_out)
         t_new = t[1:]
         dt = (t_new - self.kf_t_ns) * 1e-9

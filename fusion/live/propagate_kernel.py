@@ -1,0 +1,20 @@
+"""The per-sample estimate's compiled loop (``fusion.live.propagate``): the gyro carried sample by sample."""
+from __future__ import annotations
+
+from fusion.estimators.jit import maybe_njit
+from fusion.estimators.mekf_kernels import quat_multiply, so3_coefficients
+
+
+@maybe_njit
+def carry(q, omega, gyro_t_ns, bias, out_q):
+    """out_q[j]: q (the attitude at gyro_t_ns[0]) carried to gyro_t_ns[j+1] with the rate omega[j] - bias
+    held over [gyro_t_ns[j], gyro_t_ns[j+1]); q is updated in place."""
+    n = out_q.shape[0]
+    for j in range(n):
+        dt = (gyro_t_ns[j + 1] - gyro_t_ns[j]) * 1e-9
+        px = (omega[j, 0] - bias[0]) * dt
+        py = (omega[j, 1] - bias[1]) * dt
+        pz = (omega[j, 2] - bias[2]) * dt
+        s, c, d, hs, hc = so3_coefficients(px * px + py * py + pz * pz)
+        quat_multiply(q, hc, hs * px, hs * py, hs * pz, False)
+        out_q[j] = q
