@@ -11,6 +11,7 @@ import numpy as np
 
 from fusion.errors import ConfigError
 from fusion.live.problem import StreamProblem
+from fusion.live.propagate import Propagator, SampleRows
 
 LIVE_ESTIMATORS = ("fixed-lag", "isam2")
 
@@ -34,6 +35,8 @@ class Update:
     mag_t_ns: Optional[int] = None          # latest magnetometer epoch of the update
     b_meas_body_T: Optional[np.ndarray] = None
     b_pred_body_T: Optional[np.ndarray] = None
+    closing: bool = False                   # the segment's last keyframe, closed by a gyro gap or the end of the
+                                            # stream (known only then: its solution waited for it)
 
 
 class LiveEstimator:
@@ -49,6 +52,7 @@ class LiveEstimator:
         self.config = config if config.keyframes_per_update == 1 else config.replace(keyframes_per_update=1)
         self.estimator = estimator
         self.prob = StreamProblem(self.config)
+        self.prop = self._propagator()
         self.position = position            # Measurements with the site / orbit / GNSS track
         self.loop = None
         self.alignment = None
@@ -66,6 +70,7 @@ class LiveEstimator:
         self._pending: Optional[list] = None       # deliveries after a gap, for the next segment
         self._limbo: list = []                     # magnetometer rows after the last gyro, maybe in a gap
         self._carry = None                         # (bias, cov, t_ns) of the last update, for a restart
+        self._rest: Optional[_RestRuns] = None     # live rest detection (ground, with an accelerometer)
         self._counts_before: dict = {}             # counters of the finished segments
 
     @property
@@ -81,9 +86,11 @@ class LiveEstimator:
         out["gyro_gap_restarts"] = self.gap_restarts
         return out
 
-    def add(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T) -> None:
+    def add(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T, on_gyro=None) -> None:
         """The messages of one delivery (every message stamped up to some time): gyro rows first (the first
-        sets t_0), then the magnetometer rows, then the keyframes they complete."""
+        sets t_0), then the magnetometer rows, then the keyframes they complete. ``on_gyro()`` is called
+        once the gyro rows are in, before the magnetometer's (the session's per-sample estimates: a line's
+        estimate does not wait for the magnetometer bookkeeping)."""
         if self._pending is not None:
             self._pending.append((gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T))
             return
@@ -114,19 +121,22 @@ class LiveEstimator:
             self.prob.counts["mag_in_gyro_gap"] = self.prob.counts.get("mag_in_gyro_gap", 0) + int((~mb & ~ma).sum())
             sl = lambda x, sel: None if x is None else np.asarray(x)[sel]
             self._add_now(g[:i], sl(omega_body_rad_s, slice(0, i)), sl(accel_body_m_s2, slice(0, i)),
-                          m[mb], sl(b_body_T, mb), sl(b_ref_T, mb))
+                          m[mb], sl(b_body_T, mb), sl(b_ref_T, mb), on_gyro)
             self._pending = [(g[i:], sl(omega_body_rad_s, slice(i, None)), sl(accel_body_m_s2, slice(i, None)),
                               m[ma], sl(b_body_T, ma), sl(b_ref_T, ma))]
             self._gap_s = (t_after - t_before) * 1e-9
             self._gap_at_ns = t_before
             return
-        self._add_now(gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T)
+        self._add_now(gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T, on_gyro)
 
-    def _add_now(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T) -> None:
+    def _add_now(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T,
+                 on_gyro=None) -> None:
         if len(gyro_t_ns):
             self._last_gyro_raw_ns = int(np.max(gyro_t_ns)) if self._last_gyro_raw_ns is None \
                 else max(self._last_gyro_raw_ns, int(np.max(gyro_t_ns)))
         self.prob.add_gyro(gyro_t_ns, omega_body_rad_s, accel_body_m_s2)
+        if on_gyro is not None and len(gyro_t_ns):
+            on_gyro()
         self.prob.add_mag(mag_t_ns, b_body_T, b_ref_T)
         self.prob.cut_keyframes()
 
@@ -158,6 +168,8 @@ class LiveEstimator:
                              f"{(self._gap_at_ns - (self.prob.t0_ns or self._gap_at_ns)) * 1e-9:.1f} s of the "
                              f"segment: the attitude restarts from a new alignment, the bias is kept")
         self.prob = StreamProblem(self.config)
+        self.prop = self._propagator()
+        self._rest = None
         self.loop = None
         self.alignment = None
         self._next_k = 0
@@ -167,6 +179,36 @@ class LiveEstimator:
         pending, self._pending = self._pending, None
         for item in pending:
             self.add(*item)
+
+    def warm_up(self) -> None:
+        warm_up()
+
+    def _propagator(self) -> Propagator:
+        return Propagator(self.config.gyro_noise_density_rad_s_sqrt_hz, self.prob.delay_ns)
+
+    def gyro_rows_to_next_keyframe(self) -> Optional[int]:
+        """Gyro rows still to come up to and including the one that closes the next keyframe to solve (None
+        before the alignment, after the end or across a gap)."""
+        p = self.prob
+        if self.loop is None or self.prop.k is None or p.closed or self._pending is not None:
+            return None
+        return max((self.prop.k + 1) * p.step - (p.gyro_t_ns.end - 1), 1)
+
+    def samples(self) -> Optional[SampleRows]:
+        """The per-sample estimate (``fusion.live.propagate``) of every gyro sample received since the last
+        call, up to and including the one that closes the next keyframe to solve (its solution then replaces
+        it); None before the alignment or when nothing new arrived."""
+        prop, p = self.prop, self.prob
+        if self.loop is None or prop.k is None:
+            return None
+        j = prop.k + 1
+        if not p.closed:                    # keyframe j is gyro sample j * step (known before it is cut)
+            i_kf = j * p.step
+            return prop.carry(p, i_kf + 1, i_kf) if i_kf < p.gyro_t_ns.end else prop.carry(p, p.gyro_t_ns.end, None)
+        if j < p.n_keyframes:
+            i_kf = int(p.kf_gyro_idx[j])
+            return prop.carry(p, i_kf + 1, i_kf)
+        return prop.carry(p, p.gyro_t_ns.end, None)
 
     def updates(self, stop=None) -> Iterator[Update]:
         """Every update the data received so far allows (``stop()`` True: return early); across a gyro gap
@@ -272,11 +314,18 @@ class LiveEstimator:
             solver = gtsam.ISAM2(isam2_params(cfg))
         self.loop = IncrementalGraph(self.prob, builder, self.alignment, solver, cfg,
                                      fixed_lag=self.estimator == "fixed-lag")
+        self._rest = _RestRuns(self.prob, cfg, period_s) if (
+            cfg.rest_detection and self.prob.accel is not None and cfg.frame in ("ned", "enu")) else None
         return self._collect(0, t_start)
 
     def _step(self) -> Update:
         t_start = time.perf_counter()
         k = self._next_k
+        if self._rest is not None:             # before interval k is built: its zero-rotation factor
+            for kk, dt_s in self._rest.test(k):      # the first intervals of a run, found now: added late
+                if self.estimator != "fixed-lag" or (k - kk) * self.config.keyframe_dt_s < self.config.lag_s:
+                    from factors import R, rest
+                    self.loop.graph.add(rest.rest_factor(R(kk), R(kk + 1), dt_s))
         self.loop.step(k)                      # always an update: keyframes_per_update == 1
         self._next_k = k + 1
         return self._collect(k + 1, t_start)
@@ -297,11 +346,13 @@ class LiveEstimator:
         s0, s1 = int(p.mag_slices[j]), int(p.mag_slices[j + 1])
         mag = self._mag_prediction(j, s1 - 1, np.asarray(R), b) if s1 > s0 else (None, None, None)
         self._carry = (np.asarray(b, float).copy(), np.asarray(Pb, float).copy(), int(p.kf_t_ns[j]))
+        self.prop.reset(j, int(p.kf_gyro_idx[j]), int(p.kf_t_ns[j]), q, b, P, Pb)
         upd = Update(k=j, t_ns=int(p.kf_t_ns[j]), data_t_ns=int(p.kf_t_ns[j]) + p.delay_ns,
                      R_ref_body=np.asarray(R), q_ref_body_wxyz=q, gyro_bias_body_rad_s=np.asarray(b),
                      cov_att_ref_rad2=np.asarray(P), cov_bias_rad2_s2=np.asarray(Pb), omega_body_rad_s=omega,
                      latency_s=latency_s, solver_latency_s=float(solver_s), n_mag=s1 - s0,
-                     mag_t_ns=mag[0], b_meas_body_T=mag[1], b_pred_body_T=mag[2])
+                     mag_t_ns=mag[0], b_meas_body_T=mag[1], b_pred_body_T=mag[2],
+                     closing=bool(p.closed and j == p.n_keyframes - 1))
         if j >= 1:
             p.forget_before(j)
         return upd
@@ -325,3 +376,65 @@ class LiveEstimator:
 
 
 UNOBSERVABLE_SIGMA_DEG = 10.0    # same threshold as fusion.metrics
+
+
+class _RestRuns:
+    """Rest detection on the stream (issue #16 item 4): the batch's test (``problem.rest_intervals``: each
+    interval through ``stillness.still_interval``, runs of at least ``stillness.MIN_RUN_INTERVALS`` grouped as
+    ``stillness.still_runs`` does) decided causally, interval k when its update runs. The intervals are the
+    batch's own set; a run's first intervals are known only when the run is long enough, so their
+    zero-rotation factors join a later update (``test`` returns them) instead of their own, so the filtered
+    estimate at them differs from the batch's filtered one (the smoothed graph is the same).
+    ``prob.rest_intervals`` (what ``GraphBuilder.interval`` reads) holds the current run's intervals only."""
+
+    def __init__(self, prob, config, period_s: float):
+        self.prob, self.config, self.period_s = prob, config, float(period_s)
+        self.run: list = []
+        self.ref = None
+        self.found = 0
+        prob.rest_intervals = set()                 # replaces the buffer's batch decision: one causal rule
+        prob.counts["rest_intervals"] = 0
+
+    def test(self, k: int) -> list:
+        """Decide interval k -> k+1 (its data is in: keyframe k+1 is cut); returns the earlier intervals of
+        a run that has just become long enough, as (k, interval s): their factors are late."""
+        from fusion.estimators import stillness
+        p, cfg = self.prob, self.config
+        i0, i1 = int(p.kf_gyro_idx[k]), int(p.kf_gyro_idx[k + 1])
+        m0, m1 = int(p.mag_slices[k + 1]), int(p.mag_slices[k + 2])
+        dirs = stillness.still_interval(p.omega[i0:i1], p.accel[i0:i1], p.b_body_T[m0:m1],
+                                        cfg.gyro_noise_density_rad_s_sqrt_hz, self.period_s, p.gravity_m_s2,
+                                        cfg.gravity_gate_m_s2)
+        p.rest_intervals.discard(k - 1 - stillness.MIN_RUN_INTERVALS)     # built long ago: bounded memory
+        if dirs is None:
+            self.run = []
+            return []
+        if self.run and k == self.run[-1][0] + 1 and _angle(dirs[0], self.ref[0]) <= stillness.GRAVITY_FLOOR_RAD \
+                and _angle(dirs[1], self.ref[1]) <= stillness.FIELD_FLOOR_RAD:
+            self.run.append((k, p.t_s(k + 1) - p.t_s(k)))
+        else:
+            self.run, self.ref = [(k, p.t_s(k + 1) - p.t_s(k))], dirs
+        n = len(self.run)
+        if n < stillness.MIN_RUN_INTERVALS:
+            return []
+        p.rest_intervals.add(k)
+        self.found += 1 if n > stillness.MIN_RUN_INTERVALS else n
+        p.counts["rest_intervals"] = self.found
+        return self.run[:-1] if n == stillness.MIN_RUN_INTERVALS else []
+
+
+def _angle(u: np.ndarray, v: np.ndarray) -> float:
+    return float(np.arccos(np.clip(float(u @ v), -1.0, 1.0)))
+
+
+def warm_up() -> None:
+    """Load now what the alignment and the first updates would (gtsam, the graph modules, the compiled
+    kernels from numba's disk cache: ~0.5 s holding the interpreter lock), so that they do not stall a
+    stream that is already running: a board's lines are stamped on arrival by a reader thread that needs
+    the lock, and a port left unread fills the pty / USB buffer (the board then sends a burst)."""
+    import gtsam  # noqa: F401
+
+    from factors import gyro
+    from fusion.estimators import alignment, graph, isam2, problem  # noqa: F401
+    gyro.warm_up()
+    Propagator.warm_up()

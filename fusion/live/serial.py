@@ -7,9 +7,10 @@ source of the live engine (``fusion.live.session.LiveSession``: the same estimat
 
 Lines: ``logs.serial_lines`` (the thesis firmware's printf line, as ``fusion import serial`` reads it, or
 a CSV with a header naming columns and units). The port: pyserial, read in the source's background
-thread (``fusion.live.sources._Prefetch``), ``BLOCK_S`` = 0.5 s of lines handed to the session at a time (so the
-estimate trails the board by about half a second; the per-block IGRF call, ~25 ms, stays out of the
-update latency).
+thread (``fusion.live.sources._Prefetch``), the lines handed to the session as soon as they arrived (a block
+of whatever came; an empty block after ``BLOCK_S`` = 0.5 s without any). The session delivers each line at its
+arrival (``SerialSource.arrival_s``) and measures the per-sample estimate's latency from it; the site's IGRF
+reference is computed once an hour, outside the line path.
 
 Time
 ----
@@ -108,6 +109,7 @@ class SerialSource:
         except Exception as exc:                  # pyserial's SerialException, or OSError
             raise ConfigError(f"--serial {port}: expected a serial device to read, got: {exc}") from None
         self._utc0_ns, self._mono0_ns = time.time_ns(), time.monotonic_ns()
+        self._perf0_s = time.perf_counter()       # the session's wall clock at the same instant
         self.clock = LineClock(period_s)
         self.notes: queue.SimpleQueue = queue.SimpleQueue()
         self.counters = {"lines_ok": 0, "lines_malformed": 0, "lines_partial": 0, "lines_blank": 0, "headers": 0,
@@ -126,6 +128,10 @@ class SerialSource:
         self._lost_at: Optional[float] = None
         self._next_try = 0.0
         self._line_no = 0
+        self._reader: Optional[threading.Thread] = None
+        self._a = 0                               # start of the next block (host clock)
+        self._pending: deque = deque()            # stamped lines not handed over yet
+        self._last_handed = -1
         self.description = f"serial {port} ({parser.name} lines, {baud} baud, {self.period_s:g} s period)"
         n = 40
         g_t = self._utc0_ns + np.rint(np.arange(n) * self.period_s * 1e9).astype(np.int64)
@@ -136,6 +142,15 @@ class SerialSource:
     # -- the host clock ------------------------------------------------------------------------
     def now_ns(self) -> int:
         return self._utc0_ns + (time.monotonic_ns() - self._mono0_ns)
+
+    def arrival_s(self, t_ns: int) -> float:
+        """The session's wall time (``time.perf_counter``) of the host-clock stamp ``t_ns``: when the line
+        arrived (the session delivers each line then, and measures its latency from it)."""
+        return self._perf0_s + (int(t_ns) - self._utc0_ns) * 1e-9
+
+    def stamp_ns_at(self, wall_s: float) -> int:
+        """The host-clock stamp of the session's wall time ``wall_s`` (``arrival_s``'s inverse)."""
+        return self._utc0_ns + int(round((wall_s - self._perf0_s) * 1e9))
 
     # -- the port ------------------------------------------------------------------------------
     def _lost(self, exc, buf: bytearray) -> None:
@@ -188,7 +203,7 @@ class SerialSource:
             t = t_arrival_ns - (len(ok) - 1 - i) * P        # read together: spaced back by the period
             t = max(t, self._last_stamp + 1)
             self._last_stamp = t
-            self.clock.arrive(t)
+            self.clock.arrive(t, same_read=i > 0)
             self.counters["lines_ok"] += 1
             self.counters["gyro_z_filled"] += int(p.gyro_z_filled)
             self._q.put((t, p.omega_body_rad_s, p.b_body_T))
@@ -231,45 +246,70 @@ class SerialSource:
                     pass
 
     def blocks(self) -> Iterator:
-        """Blocks [a, a + BLOCK_S) on the host clock, each handed over once the host clock passed its end
-        (a line stamped before a block already handed over goes into the next one)."""
-        reader = threading.Thread(target=self._read_loop, name="fusion-live-serial", daemon=True)
-        reader.start()
-        a = self.now_ns()
-        last = -1
-        pending: deque = deque()
+        """``next_block`` for ever (the generator form of a live source); the reader stops when it is closed."""
         try:
             while True:
-                b = a + self.block_ns
-                wait_s = (b - self.now_ns()) * 1e-9 + HANDOVER_MARGIN_S
-                if wait_s > 0:
-                    time.sleep(wait_s)
-                while True:
-                    try:
-                        item = self._q.get_nowait()
-                    except queue.Empty:
-                        break
-                    if isinstance(item, BaseException):
-                        raise item
-                    pending.append(item)
-                t, w, m = [], [], []
-                while pending and pending[0][0] < b:
-                    ti, wi, bi = pending.popleft()
-                    last = max(int(ti), last + 1, a)
-                    t.append(last), w.append(wi), m.append(bi)
-                t = np.array(t, dtype=np.int64)
-                w = np.array(w, dtype=float).reshape(-1, 3)
-                m = np.array(m, dtype=float).reshape(-1, 3)
-                if self.keep_measurements and len(t):
-                    self._rec_t.append(t), self._rec_w.append(w), self._rec_b.append(m)
-                blk = Block(a, b, t, w, t.copy(), m)
-                if self.config is not None:
-                    blk.b_ref_T = np.repeat(self._reference_at(a)[None, :], len(t), axis=0)
-                yield blk
-                a = b
+                yield self.next_block()
         finally:
-            self._stop.set()
-            reader.join(timeout=5.0)
+            self.close()
+
+    def next_block(self, timeout: Optional[float] = None):
+        """The next block [a, b) on the host clock: handed over as soon as lines arrived (b = the host clock
+        then), or empty after ``BLOCK_S`` without any (so the session sees time pass); ``timeout`` s passed
+        before either: ``fusion.live.sources.NOT_YET``. The session calls it from its own thread (no
+        prefetch thread between the reader and the estimator). A line stamped before a block already handed
+        over (stamped, not yet queued by the reader thread) goes into the next one, its stamp moved up to
+        that block's start (microseconds)."""
+        from fusion.live.sources import NOT_YET
+        if self._reader is None:
+            self._reader = threading.Thread(target=self._read_loop, name="fusion-live-serial", daemon=True)
+            self._reader.start()
+            self._a = self.now_ns()
+        a, pending = self._a, self._pending
+        b = a + self.block_ns
+        wait_s = (b - self.now_ns()) * 1e-9 + HANDOVER_MARGIN_S
+        early = timeout is not None and timeout < wait_s
+        if early:
+            wait_s = timeout
+        try:
+            pending.append(self._q.get(timeout=wait_s) if wait_s > 0 else self._q.get_nowait())
+        except queue.Empty:
+            if early and not pending:
+                return NOT_YET
+        while True:
+            try:
+                pending.append(self._q.get_nowait())
+            except queue.Empty:
+                break
+        for item in pending:
+            if isinstance(item, BaseException):
+                raise item
+        if pending:                               # lines: hand them over now
+            b = min(b, max(self.now_ns(), max(int(x[0]) for x in pending), a) + 1)
+        t, w, m = [], [], []
+        last = self._last_handed
+        while pending and pending[0][0] < b:
+            ti, wi, bi = pending.popleft()
+            last = max(int(ti), last + 1, a)
+            t.append(last), w.append(wi), m.append(bi)
+        self._last_handed = last
+        b = max(b, last + 1)                      # stamps moved up to the start stay inside
+        t = np.array(t, dtype=np.int64)
+        w = np.array(w, dtype=float).reshape(-1, 3)
+        m = np.array(m, dtype=float).reshape(-1, 3)
+        if self.keep_measurements and len(t):
+            self._rec_t.append(t), self._rec_w.append(w), self._rec_b.append(m)
+        blk = Block(a, b, t, w, t.copy(), m)
+        if self.config is not None:
+            blk.b_ref_T = np.repeat(self._reference_at(a)[None, :], len(t), axis=0)
+        self._a = b
+        return blk
+
+    def close(self) -> None:
+        """Stop the reader thread (it closes the port)."""
+        self._stop.set()
+        if self._reader is not None:
+            self._reader.join(timeout=5.0)
 
     def _reference_at(self, t_ns: int) -> np.ndarray:
         """The IGRF reference at the site, computed once an hour (``REFERENCE_EVERY_S``): at a fixed
@@ -430,6 +470,8 @@ def open_serial_source(serial: SerialOptions, options=None, *, site=None, warn=N
     if options.frame not in (None, "ned", "enu"):
         raise ConfigError(f"--frame: a board on the ground uses 'ned' or 'enu', got {options.frame!r}")
     parser = line_parser(serial.line_format, mag_units=serial.mag_units, gyro_z_fill_deg_s=serial.gyro_z_fill_deg_s)
+    from fusion.live.estimator import warm_up
+    warm_up()                                  # before the port opens: nothing loads while lines arrive
     source = SerialSource(serial.port, parser, site=site, baud=serial.baud, period_s=serial.period_s)
     setup = resolve(source.position, options)
     for w in setup.warnings if warn is not None else ():
