@@ -250,6 +250,10 @@ def summary(est: Estimate, meas: Measurements, config) -> dict:
         "observability": observability(est, meas, config),
         "diagnostics": _jsonable(est.diagnostics),
     }
+    from fusion.report import calibration_summary      # here: fusion.report imports this module
+    cal = calibration_summary(est.diagnostics)
+    if cal is not None:
+        out["gyro_calibration"] = cal
     acc = accuracy(est, meas)
     if acc is not None:
         out["accuracy"] = acc
@@ -287,6 +291,8 @@ def summary_rows(s: dict) -> list[tuple[str, str]]:
     for m in s.get("model") or []:
         from fusion.estimators.setup import ModelNumber
         rows.append((f"  {m['name']}", ModelNumber(**m).text()))
+    from fusion.report import calibration_rows
+    rows += calibration_rows(s)
     acc = s.get("accuracy")
     if acc:
         rows += [("attitude error (smoothed)", f"RMS {acc['attitude_rms_deg']:.3f} deg, max {acc['attitude_max_deg']:.3f} "

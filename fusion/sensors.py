@@ -59,10 +59,25 @@ class GyroProfile:
     quantize: bool
     lowpass_order: int = 2
     accel_noise_density_m_s2_sqrt_hz: float = 0.0   # accelerometer white noise (same chip)
+    # the calibration priors an estimator should assume (factors/gyro_calibration.py), 1 sigma; None: the
+    # datasheet gives none (the estimator uses its unknown-sensor default)
+    scale_error_sigma: Optional[float] = None       # scale-factor error, fraction
+    misalignment_sigma_rad: Optional[float] = None  # cross-axis sensitivity / axis misalignment, rad
+    # the simulator's truth (not read by the estimators): the sensed rate is sensitivity @ omega_true, a
+    # unit with scale-factor errors on the diagonal and cross-axis terms off it (identity: a perfect triad)
+    sensitivity: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     def __post_init__(self):
         object.__setattr__(self, "turn_on_bias_body_rad_s",
                            readonly_array(self.turn_on_bias_body_rad_s, (3,), "turn_on_bias_body_rad_s"))
+        object.__setattr__(self, "sensitivity", readonly_array(self.sensitivity, (3, 3), "sensitivity"))
+        if abs(np.linalg.det(self.sensitivity)) < 1e-6:
+            raise ConfigError(f"gyro profile {self.name!r}: sensitivity must be invertible, got "
+                              f"{self.sensitivity.tolist()}")
+        for nm in ("scale_error_sigma", "misalignment_sigma_rad"):
+            v = getattr(self, nm)
+            if v is not None and not (v > 0.0 and math.isfinite(v)):
+                raise ConfigError(f"gyro profile {self.name!r}: {nm} must be > 0 or None, got {v!r}")
         _check_nonneg(self, ("noise_density_rad_s_sqrt_hz", "bias_rw_rad_s2_sqrt_hz",
                              "turn_on_bias_sigma_rad_s", "bias_prior_sigma_rad_s",
                              "accel_noise_density_m_s2_sqrt_hz"))
@@ -164,6 +179,10 @@ MPU6050 = GyroProfile(
     lowpass_order=2,
     # Datasheet table 6.2: accelerometer power spectral density 400 ug/sqrt(Hz).
     accel_noise_density_m_s2_sqrt_hz=400e-6 * G0_M_S2,
+    # Datasheet table 6.1: sensitivity scale factor tolerance +-3 % at 25 C, cross-axis sensitivity
+    # +-2 %; taken as 2-sigma bounds: 1.5 % and 1 % (0.01 rad).
+    scale_error_sigma=0.015,
+    misalignment_sigma_rad=0.01,
 )
 
 IDEAL_GYRO = GyroProfile(
@@ -220,6 +239,9 @@ BMI160 = GyroProfile(
     lowpass_order=2,
     # Datasheet table 1: accelerometer output noise density 180 ug/sqrt(Hz) (normal mode).
     accel_noise_density_m_s2_sqrt_hz=180e-6 * G0_M_S2,
+    # Not taken from the datasheet here (assumed, consumer MEMS class): scale 1 %, cross-axis 1 % (0.01 rad).
+    scale_error_sigma=0.01,
+    misalignment_sigma_rad=0.01,
 )
 
 FOG_TACTICAL = GyroProfile(
@@ -246,6 +268,9 @@ FOG_TACTICAL = GyroProfile(
     quantize=False,
     # a bare FOG triad carries no accelerometer: specific force is passed through noise-free
     accel_noise_density_m_s2_sqrt_hz=0.0,
+    # assumed for this class: scale factor known to ~100 ppm, axes to ~0.1 mrad after factory calibration
+    scale_error_sigma=1e-4,
+    misalignment_sigma_rad=1e-4,
 )
 
 MEMS_NODLPF = GyroProfile(
@@ -271,6 +296,9 @@ MEMS_NODLPF = GyroProfile(
     quantize=True,
     # Datasheet table 6.2: accelerometer power spectral density 400 ug/sqrt(Hz).
     accel_noise_density_m_s2_sqrt_hz=400e-6 * G0_M_S2,
+    # as the MPU6050 (same die, table 6.1): +-3 % scale, +-2 % cross-axis as 2-sigma bounds
+    scale_error_sigma=0.015,
+    misalignment_sigma_rad=0.01,
 )
 
 AK09911 = MagProfile(

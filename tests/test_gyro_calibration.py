@@ -313,3 +313,150 @@ def test_bad_input_messages():
         gc.prior_sigmas(time_offset_s=0.0)
     with pytest.raises(ValueError, match="10x10 covariance"):
         gc.observability(np.zeros(10), np.eye(9), gc.prior_sigmas())
+
+
+# ----------------------------------------------------------------------------- in the estimators (GraphBuilder)
+
+from fusion.estimators import get_estimator                     # noqa: E402
+from fusion.estimators.base import EstimatorConfig              # noqa: E402
+from fusion.metrics import accuracy                             # noqa: E402
+from fusion.types import Measurements, Site, Truth              # noqa: E402
+
+G_NED = np.array([0.0, 0.0, 9.80665])                 # gravity, NED (down): the accelerometer senses -g
+B_NED_T = np.array([27.5e-6, 0.0, 29.0e-6])           # a mid-latitude field in a magnetic-north NED frame
+MAG_SIGMA_T = 100e-9
+# injected sensor (what the gyro does to the true rate): +0.8 % scale on x, -0.5 % on z, 0.3 % cross-axis
+E_INJECT = np.array([[0.008, 0.003, 0.0], [0.0, 0.0, 0.003], [-0.003, 0.0, -0.005]])
+
+
+def _log(rng, omega_fn, duration_s=60.0, sensitivity=np.eye(3)):
+    """A ground log (gyro + accelerometer at 100 Hz, magnetometer at 20 Hz) of a sensor turning about its
+    centre in a constant field, with truth: ZOH truth R_k+1 = R_k Exp(omega_k dt) (what the graph integrates
+    with gyro_delay_s = 0), gyro = sensitivity @ omega + bias + white noise."""
+    n = int(round(duration_s / DT_S))
+    t_s = np.arange(n) * DT_S
+    w_true = omega_fn(t_s)
+    Rs = np.empty((n, 3, 3))
+    Rs[0] = Rotation.from_rotvec([0.2, -0.1, 0.7]).as_matrix()
+    steps = Rotation.from_rotvec(w_true * DT_S).as_matrix()
+    for k in range(n - 1):
+        Rs[k + 1] = Rs[k] @ steps[k]
+    bias = np.array([0.004, -0.003, 0.002])                        # rad/s (0.2 deg/s class)
+    gyro = w_true @ np.asarray(sensitivity).T + bias + rng.normal(0.0, ND / math.sqrt(DT_S), (n, 3))
+    accel = np.einsum("nji,j->ni", Rs, -G_NED) + rng.normal(0.0, 0.01, (n, 3))
+    t_m = np.arange(0.004, duration_s - 0.02, 0.05)
+    k = np.floor(t_m / DT_S).astype(int)
+    Rm = Rs[k] @ Rotation.from_rotvec(w_true[k] * (t_m - k * DT_S)[:, None]).as_matrix()
+    b = np.einsum("nji,j->ni", Rm, B_NED_T) + rng.normal(0.0, MAG_SIGMA_T, (len(t_m), 3))
+    t0 = 1_780_272_000_000_000_000
+    g_ns = t0 + np.round(t_s * 1e9).astype(np.int64)
+    m_ns = t0 + np.round(t_m * 1e9).astype(np.int64)
+    truth = Truth(frame="ned", attitude_t_ns=m_ns, q_ref_body_wxyz=Rotation.from_matrix(Rm).as_quat(scalar_first=True),
+                  bias_t_ns=g_ns[[0, -1]], gyro_bias_body_rad_s=np.tile(bias, (2, 1)))
+    return Measurements(gyro_t_ns=g_ns, omega_body_rad_s=gyro, mag_t_ns=m_ns, b_body_T=b, accel_body_m_s2=accel,
+                        site=Site(lat_deg=19.43, lon_deg=-99.13, alt_m=2240.0), truth=truth, source="test:tumble")
+
+
+def _tumbling(t):
+    """All three axes excited with changing rates (~1 rad/s), so scale is not a constant bias."""
+    return np.column_stack([1.0 * np.sin(2 * np.pi * 0.13 * t), 0.8 * np.sin(2 * np.pi * 0.21 * t + 1.0),
+                            0.9 * np.sin(2 * np.pi * 0.07 * t + 2.0)])
+
+
+def _yaw_only(t):
+    return np.column_stack([np.zeros_like(t), np.zeros_like(t), 1.0 * np.sin(2 * np.pi * 0.1 * t)])
+
+
+def _config(calibration: bool) -> EstimatorConfig:
+    return EstimatorConfig(frame="ned", ref_field_T=tuple(B_NED_T), gyro_delay_s=0.0, gyro_noise_density_rad_s_sqrt_hz=ND,
+                           gyro_bias_rw_rad_s2_sqrt_hz=1e-6, gyro_bias_prior_sigma_rad_s=0.02, mag_sigma_T=MAG_SIGMA_T,
+                           rest_detection=False, gyro_calibration=calibration, calib_scale_prior_sigma=0.02,
+                           calib_misalign_prior_sigma_rad=0.01)
+
+
+def _components(est):
+    return {c["name"]: c for c in est.diagnostics["gyro_calibration"]["components"]}
+
+
+@pytest.mark.parametrize("estimator", ["batch", "isam2"])
+def test_graph_recovers_injected_scale_and_cross_axis(estimator):
+    meas = _log(np.random.default_rng(11), _tumbling, sensitivity=np.eye(3) + E_INJECT)
+    # iSAM2 without its innovation gate: on this 1 rad/s tumble the gate rejects 60 % of the samples even of a
+    # perfect gyro with the calibration state off (720 of 1200; a gate issue of its own, not the state's), and
+    # the rejected set differs from the batch's, which has no gate
+    cfg = _config(True).replace(innovation_gate=estimator != "isam2")
+    est = get_estimator(estimator)(meas, cfg)
+    comps = _components(est)
+    # the state is the correction (I + M) = sensitivity^-1 = I - E + E^2 - ...: first order -E, the E^2 terms
+    # are < 1e-4, below a fifth of the sigmas asserted below
+    expected = {"scale_x": -0.008, "scale_y": 0.0, "scale_z": 0.005, "misalign_xy": -0.003, "misalign_yz": -0.003,
+                "misalign_zx": 0.003, "misalign_xz": 0.0, "misalign_yx": 0.0, "misalign_zy": 0.0}
+    for name, want in expected.items():
+        c = comps[name]
+        assert c["observable"], f"{name}: sigma {c['sigma']:.2g} vs prior {c['prior_sigma']:.2g}"
+        # recovered within 3 sigma (the marginal's), and that sigma well below the 0.3 % injected cross-axis
+        assert abs(c["value"] - want) < 3 * c["sigma"], f"{name}: {c['value']:+.5f} +- {c['sigma']:.5f}, want {want:+.5f}"
+        assert c["sigma"] < 0.003 / 3, f"{name}: sigma {c['sigma']:.2g} not below a third of the 0.3 % injected"
+    assert not comps["time_offset_s"]["estimated"] and not comps["time_offset_s"]["observable"]
+    # the attitude keeps its accuracy: without the state the 0.8 % scale on 1 rad/s is a ~0.5 deg/s rate error
+    acc_on = accuracy(est, meas)
+    acc_off = accuracy(get_estimator(estimator)(meas, cfg.replace(gyro_calibration=False)), meas)
+    assert acc_on["attitude_rms_deg"] < acc_off["attitude_rms_deg"], (acc_on["attitude_rms_deg"], acc_off["attitude_rms_deg"])
+    # NEES of a 3-dof error: mean 3 if consistent; 6 allows the settle-in and the field's few samples a keyframe
+    assert acc_on["nees_mean"] < 6.0, acc_on["nees_mean"]
+
+
+def test_rotation_about_one_axis_leaves_the_others_unobservable():
+    meas = _log(np.random.default_rng(12), _yaw_only)
+    comps = _components(get_estimator("batch")(meas, _config(True)))
+    # omega = (0, 0, w_z): only the z column of M multiplies a nonzero rate (scale_z, misalign_xz, misalign_yz);
+    # every term of the x and y columns multiplies zero, its sigma stays at its prior
+    for name in ("scale_x", "scale_y", "misalign_xy", "misalign_yx", "misalign_zx", "misalign_zy"):
+        c = comps[name]
+        assert not c["observable"], f"{name}: {c['sigma']:.2g} vs prior {c['prior_sigma']:.2g}"
+        assert c["sigma"] > 0.9 * c["prior_sigma"], f"{name}: sigma {c['sigma']:.2g} shrank below 0.9 x prior"
+    assert comps["scale_z"]["observable"], comps["scale_z"]
+
+
+def test_calibration_on_a_perfect_gyro_costs_no_accuracy():
+    """No injected error: the state (9 more unknowns) must not cost attitude accuracy beyond the run-to-run
+    spread of the seeds."""
+    on, off = [], []
+    for seed in (21, 22, 23):
+        meas = _log(np.random.default_rng(seed), _tumbling)
+        on.append(accuracy(get_estimator("batch")(meas, _config(True)), meas)["attitude_rms_deg"])
+        off.append(accuracy(get_estimator("batch")(meas, _config(False)), meas)["attitude_rms_deg"])
+    on, off = np.array(on), np.array(off)
+    spread = float(np.std(off, ddof=1))
+    assert float(np.mean(on - off)) <= spread, f"on {on}, off {off}: mean difference above the spread {spread:.4f}"
+
+
+def test_setup_auto_switch_and_summary_rows():
+    from fusion import api
+    from fusion.metrics import summary_rows
+    meas = _log(np.random.default_rng(13), _tumbling, duration_s=30.0, sensitivity=np.eye(3) + E_INJECT)
+    run = api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0)
+    model = {m["name"]: m for m in run.summary["model"]}
+    # the log names no sensor: auto compares the 3 % default scale prior x ~0.8 rad/s RMS rate with the noise
+    assert model["gyro_calibration"]["value"] == "on" and model["gyro_calibration"]["source"].startswith("auto")
+    assert model["gyro_scale_prior_sigma"]["source"].startswith("default")
+    cal = run.summary["gyro_calibration"]
+    assert [c["name"] for c in cal["components"]][-1] == "time_offset"
+    assert cal["components"][-1]["status"] in ("observable", "unobservable")     # estimated: an unknown gyro
+    text = dict(summary_rows(run.summary))
+    assert "  scale_x [%]" in text and ("observable" in text["  scale_x [%]"])
+    still = _log(np.random.default_rng(14), lambda t: np.zeros((len(t), 3)), duration_s=30.0)
+    model = {m["name"]: m for m in api.estimate(still, "batch", check=False, frame="ned",
+                                                declination_deg=0.0).summary["model"]}
+    assert model["gyro_calibration"]["value"] == "off", model["gyro_calibration"]
+
+
+def test_calibration_options_errors():
+    from fusion.errors import ConfigError
+    from fusion.estimators.setup import RunOptions
+    with pytest.raises(ConfigError, match="gyro_calibration: expected one of auto, on, off, got 'yes'"):
+        RunOptions(gyro_calibration="yes")
+    with pytest.raises(ConfigError, match="gyro_time_offset: the time offset lives in the calibration state"):
+        EstimatorConfig(gyro_time_offset=True)
+    with pytest.raises(ConfigError, match="calib_scale_prior_sigma: expected a finite value > 0"):
+        EstimatorConfig(gyro_calibration=True, calib_scale_prior_sigma=0.0)

@@ -1,6 +1,8 @@
 """The estimating commands' flags and the one place they become ``RunOptions`` (``run_options``)."""
 from __future__ import annotations
 
+import argparse
+
 from fusion.cli.common import print_warnings
 
 
@@ -25,6 +27,12 @@ def add_estimation_options(s) -> None:
     s.add_argument("--field-model", default=None, choices=["auto", "igrf", "local"],
                    help="reference field: local = a constant field measured in the log (ground), igrf = IGRF-14; "
                         "auto (default): local on the ground for a sensor the log does not name, else IGRF-14")
+    s.add_argument("--gyro-calibration", default=None, choices=["auto", "on", "off"],
+                   help="gyro scale-factor / cross-axis state in the graph (a Python factor per keyframe): auto "
+                        "(default) = on when the motion excites it (README 'Gyro calibration')")
+    s.add_argument("--gyro-time-offset", default=None, action=argparse.BooleanOptionalAction,
+                   help="with the calibration state, also estimate the gyro-magnetometer time offset (default: "
+                        "for a gyro the log names no profile for)")
     s.add_argument("--mag-calibration", default=None, metavar="CAL.json",
                    help="apply a hard/soft-iron calibration (from `fusion calibrate-mag`) to the magnetometer")
     s.add_argument("--declination", type=float, default=None, metavar="DEG",
@@ -48,7 +56,9 @@ def run_options(args):
                       mag_model=getattr(args, "mag_model", None), hard_iron=bool(getattr(args, "hard_iron", False)),
                       declination_deg=getattr(args, "declination", None),
                       gravity=not bool(getattr(args, "no_gravity", False)),
-                      field_model=getattr(args, "field_model", None) or "auto")
+                      field_model=getattr(args, "field_model", None) or "auto",
+                      gyro_calibration=getattr(args, "gyro_calibration", None) or "auto",
+                      gyro_time_offset=getattr(args, "gyro_time_offset", None))
 
 
 def site_of(args):

@@ -115,6 +115,13 @@ class EstimatorConfig:
                                                                   # factors on still intervals (factors/rest.py)
     ref_field_T: Optional[tuple] = None                           # ned/enu: a constant local reference field (x, y, z in the
                                                                   # frame, tesla) instead of IGRF's (fusion.estimators.setup)
+    gyro_calibration: bool = False                                # gyro scale / cross-axis state C(0) (factors/gyro_calibration.py)
+                                                                  # in every interval factor; resolved by setup ("auto")
+    calib_scale_prior_sigma: float = 0.02                         # its prior: scale-factor error, fraction (2 %)
+    calib_misalign_prior_sigma_rad: float = 1.0 * DEG2RAD         # cross-axis / mounting error, rad (1 deg)
+    gyro_time_offset: bool = False                                # also the gyro-vs-magnetometer time offset C(0)[9]
+                                                                  # (factors/mag_time_offset.py; mag_model field only)
+    calib_time_offset_prior_sigma_s: float = 0.05                 # its prior, s (50 ms)
 
     def __post_init__(self):
         for name, value in thesis_noise().items() if any(getattr(self, n) is None for n in NOISE_FIELDS) else ():
@@ -158,6 +165,16 @@ class EstimatorConfig:
                               f"{self.heading_reference_sigma_rad!r}")
         if not (self.keyframe_max_angle_rad >= 0 and math.isfinite(self.keyframe_max_angle_rad)):
             raise ConfigError(f"keyframe_max_angle_rad: expected a finite angle >= 0, got {self.keyframe_max_angle_rad!r}")
+        for name in ("calib_scale_prior_sigma", "calib_misalign_prior_sigma_rad", "calib_time_offset_prior_sigma_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ConfigError(f"{name}: expected a finite value > 0, got {v!r}")
+        if self.gyro_time_offset and not self.gyro_calibration:
+            raise ConfigError("gyro_time_offset: the time offset lives in the calibration state; expected "
+                              "gyro_calibration=True with it, got gyro_calibration=False")
+        if self.gyro_time_offset and (self.mag_model != "field" or self.hard_iron):
+            raise ConfigError(f"gyro_time_offset: estimated in the 3-D field factors (mag_model 'field', no hard-iron "
+                              f"state), got mag_model {self.mag_model!r}, hard_iron {self.hard_iron}")
         if self.keyframes_per_update < 1:
             raise ConfigError(f"keyframes_per_update: expected >= 1, got {self.keyframes_per_update}")
 

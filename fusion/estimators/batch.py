@@ -14,12 +14,14 @@ import gtsam
 import numpy as np
 
 from factors import B, R
+from factors.gyro_calibration import C
 from fusion import timing
 from fusion.errors import EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
+from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_point_error_rad,
+                                     calibration_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      initial_values, make_estimate, prior_graph)
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
@@ -51,11 +53,13 @@ def run_with_big_stack(fn):
 
 
 def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, init: gtsam.Values | None,
-                progress: ProgressFn = None):
+                progress: ProgressFn = None, calib_hat: np.ndarray | None = None):
     """The whole-log graph, every interval preintegrated (and its magnetometer samples moved into the
     keyframe's frame) about ``bias_hat[k]`` (None: zero), and initial values (``init``, else the gyro
     dead-reckoning from the alignment)."""
     builder = GraphBuilder(prob, config)
+    if calib_hat is not None:           # the calibration point of the previous pass (graph.py: C(0))
+        builder.calib_hat = np.asarray(calib_hat, dtype=float)
     graph = prior_graph(prob, builder, al)
     values = initial_values(al, config) if init is None else gtsam.Values(init)
     if init is None and bias_hat is not None:
@@ -92,14 +96,14 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
     def solve():
         # every interval re-built about the solved bias until that point stops moving (bias_point.py;
         # built once about zero, a 0.25 deg/s turn-on bias left the batch 0.22 deg RMS off iSAM2)
-        bias_hat, init, iters = None, None, 0
+        bias_hat, init, iters, calib_hat = None, None, 0, None
         if config.align_bias_rad_s is not None:
             # a second start (fusion.second_start): the first pass dead-reckons with the attitude-free bias
             bias_hat = np.tile(np.asarray(config.align_bias_rad_s, dtype=float), (K, 1))
         for passes in range(1, MAX_BIAS_PASSES + 1):
             prob.counts = dict(counts0)
             t0 = time.perf_counter()
-            graph, values = build_graph(prob, config, al, bias_hat, init, progress if passes == 1 else None)
+            graph, values = build_graph(prob, config, al, bias_hat, init, progress if passes == 1 else None, calib_hat)
             t1 = time.perf_counter()
             opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
             result = opt.optimize()
@@ -110,7 +114,15 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             off = bias_point_error_rad(prob.kf_t_ns, np.arange(K - 1), b_new[:-1],
                                        np.zeros_like(b_new[:-1]) if bias_hat is None else bias_hat[:-1])
             bias_hat, init = b_new, result
-            if not np.any(off > BIAS_POINT_TOL_RAD):
+            stale = np.any(off > BIAS_POINT_TOL_RAD)
+            if config.gyro_calibration:      # and the calibration point C(0) (graph.calib_point_error_rad)
+                c_new = np.asarray(result.atVector(C(0)))
+                c_old = np.zeros_like(c_new) if calib_hat is None else calib_hat
+                ks = np.arange(K - 1)
+                stale |= bool(np.any(calib_point_error_rad(GraphBuilder(prob, config), ks, c_new,
+                                                           np.tile(c_old, (len(ks), 1))) > CALIB_POINT_TOL_RAD))
+                calib_hat = c_new
+            if not stale:
                 break
         t2 = time.perf_counter()
         marg = gtsam.Marginals(graph, result)
@@ -122,6 +134,8 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             Ps.append(cov_body_to_ref(Rm, np.asarray(marg.marginalCovariance(R(k)))))
             Pbs.append(np.asarray(marg.marginalCovariance(B(k))))
         extra = hard_iron_diagnostics(result.atVector, marg.marginalCovariance) if config.hard_iron else {}
+        if config.gyro_calibration:
+            extra.update(calibration_diagnostics(result.atVector, marg.marginalCovariance, config))
         seconds["marginals"] = time.perf_counter() - t2
         return Rs, bs, Ps, Pbs, iters, graph.error(result), {"bias_passes": passes, **extra}
 

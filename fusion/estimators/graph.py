@@ -16,9 +16,19 @@ Graph, per keyframe interval k -> k+1 (keyframes every ``keyframe_dt_s`` on gyro
     R(0): prior from the alignment (TRIAD / Wahba / single vector with a wide weak axis)
     B(0): prior N(0, turn-on spread)
 
+With ``config.gyro_calibration`` a calibration key C(0) (factors/gyro_calibration.py: 3 scale factors,
+6 cross-axis terms, the gyro-magnetometer time offset) joins the graph once per log, with a prior
+N(0, diag(calib_*_prior_sigma^2)); every interval's AHRSFactor is swapped for the calibration factor on
+(R(k), R(k+1), B(k), C(0)) preintegrated about the current estimate of C (``GraphBuilder.calib_hat``),
+and the magnetometer samples are carried by the calibrated rate. With ``config.gyro_time_offset`` each
+keyframe's field factors become one time-offset field factor on (R(k+1), B(k), C(0))
+(factors/mag_time_offset.py). Both are CustomFactors: one Python callback per interval (and one per
+keyframe with the time offset) at each linearisation, the cost README "Gyro calibration" measures.
+
 Magnetometer samples attach to the END keyframe of their interval, so after the update that adds
 interval k the newest state R(k+1) already carries the latest measurements (a true filtered estimate).
-Only built-in factors are used in the hot path (no Python callbacks at linearisation: GTSAM_NOTES).
+Without the calibration state only built-in factors are used in the hot path (no Python callbacks at
+linearisation: GTSAM_NOTES).
 
 The measurements cut into intervals: fusion/estimators/problem.py (``Problem``, ``build_problem``); the
 initial attitude: fusion/estimators/alignment.py. Building an interval's factors is the live update's
@@ -35,6 +45,9 @@ from scipy.spatial.transform import Rotation
 
 from factors import B, H, R
 from factors import bias_random_walk, gravity, gyro, heading, mag_heading, magnetometer, priors, rest
+from factors import gyro_calibration as gc
+from factors import mag_time_offset as mto
+from factors.gyro_calibration import C
 from fusion import frames
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.estimators import gates, gravity_windows, rotations
@@ -74,6 +87,26 @@ class GraphBuilder:
         self.mag_keep = None         # a dict: keyframe j -> the gate's decisions, recorded for rebuild_interval
         self.dip_keep: dict = {}     # the dip gate's, recorded alike (while mag_keep is a dict)
         self._dip_rejecting_since = None
+        # C's linearisation point (the prior mean until a solver moves it: IncrementalGraph, batch passes)
+        self.calib_hat = np.zeros(gc.CALIB_DIM)
+        self.calib_cov = None        # C's newest marginal covariance (incremental solvers), for the innovation gate
+        if config.gyro_calibration:          # compile the calibration kernels now, not in the first update
+            gc.preintegrate(np.zeros((2, 3)), np.full(2, 0.01), np.zeros(3), config.gyro_noise_density_rad_s_sqrt_hz)
+            if config.gyro_time_offset:
+                mto.moved_samples(np.zeros((2, 3)), np.array([0, 10], np.int64), 20, np.array([15], np.int64),
+                                  np.ones((1, 3)), np.zeros(3))
+
+    def _carry_rates(self, w: np.ndarray) -> np.ndarray:
+        """The rates the magnetometer samples are carried with: (I + M_hat) omega_meas with the calibration
+        state on (the bias is taken off by partial_rotations), the measured rates otherwise."""
+        if not self.config.gyro_calibration:
+            return w
+        return w @ gc.correction_matrix(self.calib_hat).T
+
+    def interval_turn_rad(self, k: int) -> float:
+        """How far the gyro turned over interval k (rad): what a calibration change rotates it by, per unit."""
+        t, w, dt_s = self._interval_gyro(k)
+        return float(np.sum(np.linalg.norm(w, axis=1) * dt_s))
 
     def _interval_gyro(self, k: int):
         p = self.prob
@@ -107,12 +140,24 @@ class GraphBuilder:
         if k in p.gap_intervals:
             return self._gap_interval(k, bias_hat)
         t, w, dt_s = self._interval_gyro(k)
-        pim = gyro.preintegrate(self.params, w, dt_s, bias_hat)
+        graph = gtsam.NonlinearFactorGraph()
+        if cfg.gyro_calibration:                # scale / cross-axis state C(0): the calibration factor instead
+            cp = gc.preintegrate(w, dt_s, bias_hat, cfg.gyro_noise_density_rad_s_sqrt_hz, self.calib_hat)
+            delta_R = gtsam.Rot3(cp.delta_R)
+            graph.add(gc.calibration_factor(cp, R(k), R(k + 1), B(k), C(0)))
+        else:
+            pim = gyro.preintegrate(self.params, w, dt_s, bias_hat)
+            delta_R = pim.deltaRij()
+            graph.add(gyro.gyro_factor(R(k), R(k + 1), B(k), pim))
         if self.predicted is not None:          # the innovation gate's prediction of R(k+1)
             Rk, P = self.predicted
-            self._pred = (Rk @ pim.deltaRij().matrix(), P)
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(gyro.gyro_factor(R(k), R(k + 1), B(k), pim))
+            R_pred = Rk @ delta_R.matrix()
+            if cfg.gyro_calibration and self.calib_cov is not None:
+                # the calibration's uncertainty turns the prediction too: D_m Sigma_m D_m^T (body axes of
+                # R(k+1)), in the reference axes; without it an unconverged scale gates good samples
+                Dm = cp.d_misc
+                P = P + R_pred @ (Dm @ self.calib_cov[:9, :9] @ Dm.T) @ R_pred.T
+            self._pred = (R_pred, P)
         graph.add(bias_random_walk.bias_between_factor(B(k), B(k + 1), cfg.gyro_bias_rw_rad_s2_sqrt_hz,
                                                        float(dt_s.sum())))
         if k in p.rest_intervals:               # still: R(k+1) = R(k), the gyro's mean is its bias
@@ -120,7 +165,7 @@ class GraphBuilder:
         self.add_mag_factors(graph, k + 1, bias_hat, interval=(t, w))
         if self.use_gravity:
             self.add_gravity_factor(graph, k + 1, bias_hat, t, w)
-        return graph, pim.deltaRij()
+        return graph, delta_R
 
     def rebuild_interval(self, k: int, bias_hat: np.ndarray):
         """Interval k built again about another bias point (a smoother's final pass), with the same
@@ -221,6 +266,7 @@ class GraphBuilder:
         s0, s1 = p.mag_slices[j], p.mag_slices[j + 1]
         if s1 <= s0:
             return
+        carried = None          # the time-offset factor's linearisation (factors/mag_time_offset.py)
         if j == 0:   # only samples exactly at t_0
             moved = p.b_body_T[s0:s1]
             to_end = np.repeat(np.eye(3)[None], s1 - s0, axis=0)
@@ -232,10 +278,14 @@ class GraphBuilder:
                 t, w = interval
             t_end = int(p.kf_t_ns[j])
             q = np.append(p.mag_t_ns[s0:s1], t_end)
-            dR = rotations.partial_rotations(w, t, t_end, q, bias_hat)
+            dR = rotations.partial_rotations(self._carry_rates(w), t, t_end, q, bias_hat)
             # R(t) = R_j DeltaR(t->t_j)^T with DeltaR(t->t_j) = DeltaR(t_k->t)^T DeltaR(t_k->t_j)
             to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])        # dR_full^T dR_partial
             moved = np.einsum("nij,nj->ni", to_end, p.b_body_T[s0:s1])
+            if cfg.gyro_time_offset:      # carried at gyro stamp t_m + dt_hat, with its derivatives
+                carried = mto.moved_samples(w, t, t_end, p.mag_t_ns[s0:s1], p.b_body_T[s0:s1], bias_hat,
+                                            self.calib_hat)
+                moved = carried[0]
             dts = (t_end - p.mag_t_ns[s0:s1]) * 1e-9
         b_ref = p.b_ref_T[s0:s1]
         sig = magnetometer.effective_sigma_T(cfg.mag_sigma_T, b_ref, cfg.gyro_noise_density_rad_s_sqrt_hz, dts)
@@ -249,12 +299,14 @@ class GraphBuilder:
             if not keep.any():
                 return
             moved, sig, to_end, b_ref = moved[keep], sig[keep], to_end[keep], b_ref[keep]
+            carried = None if carried is None else tuple(x[keep] for x in carried)
         gated_before = self.mag_keep is not None and j in self.mag_keep
         if (self._pred is not None or gated_before) and cfg.mag_model == "field" and not cfg.hard_iron:
             keep = self._innovation_gate(j, moved, b_ref, sig)
             if not keep.any():
                 return
             moved, sig, to_end, b_ref = moved[keep], sig[keep], to_end[keep], b_ref[keep]
+            carried = None if carried is None else tuple(x[keep] for x in carried)
         if cfg.mag_model == "heading":
             self._add_heading_factor(graph, j, moved, sig, b_ref)
             return
@@ -264,6 +316,11 @@ class GraphBuilder:
         if cfg.hard_iron:
             for i, (m, bref, s) in enumerate(zip(moved, b_ref, sig)):
                 graph.add(magnetometer.hard_iron_field_factor(R(j), H(0), m, bref, to_end[i], float(s)))
+        elif carried is not None:
+            # one factor for the keyframe's samples; Gaussian: a Huber on the stacked 3M residual would weigh
+            # the whole keyframe by one norm (mag_time_offset's docstring), the gates above took the outliers
+            graph.add(mto.time_offset_field_factor(R(j), B(j - 1), C(0), carried, b_ref, sig, bias_hat,
+                                                   self.calib_hat))
         else:
             for f in magnetometer.field_factors(R(j), moved, b_ref, sig, cfg.mag_huber_k):
                 graph.add(f)
@@ -304,6 +361,8 @@ def prior_graph(prob: Problem, builder: GraphBuilder, al: Alignment) -> gtsam.No
     else:
         g.add(bias_random_walk.bias_prior_factor(B(0), builder.config.gyro_bias_prior_sigma_rad_s))
     builder.add_mag_factors(g, 0, np.zeros(3) if al.bias0_rad_s is None else np.asarray(al.bias0_rad_s, float))
+    if builder.config.gyro_calibration:
+        g.add(gc.calibration_prior_factor(C(0), calibration_prior_sigmas(builder.config)))
     if builder.config.hard_iron:
         g.add(gtsam.PriorFactorVector(H(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
             3, builder.config.hard_iron_prior_sigma_T * 1e9)))     # nT inside the graph
@@ -317,7 +376,47 @@ def initial_values(al: Alignment, config: EstimatorConfig) -> gtsam.Values:
     v.insert(B(0), np.zeros(3) if al.bias0_rad_s is None else np.asarray(al.bias0_rad_s, float))
     if config.hard_iron:
         v.insert(H(0), np.zeros(3))
+    if config.gyro_calibration:
+        v.insert(C(0), np.zeros(gc.CALIB_DIM))
     return v
+
+
+def calibration_prior_sigmas(config: EstimatorConfig) -> np.ndarray:
+    """The prior sigmas of C(0) (10,), in C's order (factors/gyro_calibration.CALIB_NAMES)."""
+    return gc.prior_sigmas(config.calib_scale_prior_sigma, config.calib_misalign_prior_sigma_rad,
+                           config.calib_time_offset_prior_sigma_s)
+
+
+def calibration_diagnostics(value_fn, marginal_fn, config: EstimatorConfig) -> dict:
+    """C(0) with 1-sigma from the marginals, each component flagged unobservable when its posterior sigma is
+    not below ``gc.OBSERVABLE_SHRINK`` x its prior sigma (the motion did not excite it), for the summary."""
+    c = np.asarray(value_fn(C(0)), dtype=float)
+    cov = np.asarray(marginal_fn(C(0)), dtype=float)
+    comps = gc.observability(c, cov, calibration_prior_sigmas(config))
+    rows = []
+    for i, comp in enumerate(comps):
+        estimated = i != gc.I_TIME_OFFSET or config.gyro_time_offset
+        rows.append({"name": comp.name, "value": comp.value, "sigma": comp.sigma, "prior_sigma": comp.prior_sigma,
+                     "estimated": estimated, "observable": bool(comp.observable and estimated)})
+    return {"gyro_calibration": {"components": rows, "shrink_threshold": gc.OBSERVABLE_SHRINK,
+                                 "correction_matrix": gc.correction_matrix(c).tolist(),
+                                 "time_offset_estimated": bool(config.gyro_time_offset)}}
+
+
+CALIB_POINT_TOL_RAD = 1e-5      # as bias_point.BIAS_POINT_TOL_RAD: a re-build when C's point turns an interval more
+
+
+def calib_point_error_rad(builder: "GraphBuilder", intervals, c_solved: np.ndarray, c_hat) -> np.ndarray:
+    """Per interval k: the rotation (rad) the scale / cross-axis linearisation point's error makes over the
+    interval, max |dm| x the angle turned, and the time offset's, |d dt| x the interval's largest rate."""
+    c_solved = np.asarray(c_solved, dtype=float)
+    out = np.zeros(len(intervals))
+    for i, k in enumerate(intervals):
+        d = np.abs(c_solved - np.asarray(c_hat[i], dtype=float))
+        _, w, _ = builder._interval_gyro(int(k))
+        rate = float(np.linalg.norm(w, axis=1).max()) if len(w) else 0.0
+        out[i] = float(d[:9].max()) * builder.interval_turn_rad(int(k)) + float(d[gc.I_TIME_OFFSET]) * rate
+    return out
 
 
 def hard_iron_diagnostics(values_or_solver, marginal_fn) -> dict:
@@ -336,6 +435,8 @@ def isam2_params(config: EstimatorConfig) -> gtsam.ISAM2Params:
     tmap.insert(("r", np.full(3, config.relin_threshold_rot_rad)))
     tmap.insert(("b", np.full(3, config.relin_threshold_bias_rad_s)))
     tmap.insert(("h", np.full(3, 1.0)))          # hard-iron state, nT
+    # calibration state: 1e-4 (0.01 % scale, 0.006 deg cross-axis) and 0.1 ms time offset
+    tmap.insert(("c", np.full(gc.CALIB_DIM, 1e-4)))
     params.setRelinearizeThreshold(tmap)
     params.relinearizeSkip = config.relinearize_skip
     params.findUnusedFactorSlots = True   # passing own params silently turns it off (GTSAM_NOTES)

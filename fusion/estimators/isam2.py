@@ -15,11 +15,13 @@ import gtsam
 import numpy as np
 
 from factors import B, H, R
+from factors.gyro_calibration import C
 from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
+from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_point_error_rad,
+                                     calibration_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      initial_values, isam2_params, make_estimate, prior_graph)
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
@@ -47,6 +49,7 @@ class IncrementalGraph:
         self.filt_P: list[np.ndarray] = []
         self.filt_Pb: list[np.ndarray] = []
         self.built: dict | None = {} if record and not fixed_lag else None   # k -> (bias point, factor indices)
+        self.built_calib: dict = {}       # k -> the calibration point C(0) interval k was built about
         self._pending: list = []          # (k, bias point, first, end) positions in self.graph
         if self.built is not None:
             builder.mag_keep = {}
@@ -69,6 +72,10 @@ class IncrementalGraph:
         t_solved = time.perf_counter()
         self.R_cur = self.solver.calculateEstimateRot3(R(k))
         self.b_hat = np.asarray(self.solver.calculateEstimateVector(B(k)))
+        if self.config.gyro_calibration:          # the next intervals preintegrated about the newest C
+            self.builder.calib_hat = np.asarray(self.solver.calculateEstimateVector(C(0)))
+            if self.config.innovation_gate:
+                self.builder.calib_cov = np.asarray(self.solver.marginalCovariance(C(0)))
         P = self.solver.marginalCovariance(R(k))
         Pb = self.solver.marginalCovariance(B(k))
         t_end = time.perf_counter()
@@ -95,6 +102,8 @@ class IncrementalGraph:
             P = self.P_cur + np.eye(3) * self.config.gyro_noise_density_rad_s_sqrt_hz ** 2 * dt
             self.builder.predicted = (self.R_cur.matrix(), P)     # the builder composes the interval's gyro
         g, dR = self.builder.interval(k, self.b_hat)
+        if self.built is not None and self.config.gyro_calibration:
+            self.built_calib[k] = self.builder.calib_hat.copy()
         if self.built is not None:
             self._pending.append((k, self.b_hat, int(self.graph.size()), int(self.graph.size() + g.size())))
         self.graph.push_back(g)
@@ -107,6 +116,8 @@ class IncrementalGraph:
         self.stamps[B(k + 1)] = t
         if self.config.hard_iron:
             self.stamps[H(0)] = t       # re-stamped so the fixed-lag smoother keeps the constant state
+        if self.config.gyro_calibration:
+            self.stamps[C(0)] = t       # likewise the calibration state
         last = k + 1 == self.prob.n_keyframes - 1
         if (k + 1) % self.config.keyframes_per_update == 0 or last:
             self._flush(k + 1)
@@ -133,13 +144,21 @@ class IncrementalGraph:
             b_hat = np.array([self.built[k][0] for k in ks]).reshape(-1, 3)
             best = self.solver.calculateBestEstimate()     # full back-substitution (not the wildfire's)
             b_s = np.array([best.atVector(B(int(k))) for k in ks]).reshape(-1, 3)
-            stale = np.nonzero(bias_point_error_rad(p.kf_t_ns, ks, b_s, b_hat) > BIAS_POINT_TOL_RAD)[0]
+            stale_b = bias_point_error_rad(p.kf_t_ns, ks, b_s, b_hat) > BIAS_POINT_TOL_RAD
+            if self.config.gyro_calibration:      # and those whose calibration point C(0) has moved on
+                c_s = np.asarray(best.atVector(C(0)))
+                self.builder.calib_hat = c_s
+                stale_b |= calib_point_error_rad(self.builder, ks, c_s, [self.built_calib[int(k)] for k in ks]) \
+                    > CALIB_POINT_TOL_RAD
+            stale = np.nonzero(stale_b)[0]
             if len(stale) == 0:
                 break
             graph, remove, pending = gtsam.NonlinearFactorGraph(), [], []
             for i in stale:
                 k = int(ks[i])
                 g, _ = self.builder.rebuild_interval(k, b_s[i])
+                if self.config.gyro_calibration:
+                    self.built_calib[k] = self.builder.calib_hat.copy()
                 pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
                 graph.push_back(g)
                 remove += self.built[k][1]
@@ -190,6 +209,8 @@ def estimate_isam2(meas: Measurements, config: EstimatorConfig, progress: Progre
             Pbs.append(np.asarray(isam.marginalCovariance(B(k))))
     if config.hard_iron:
         diag.update(hard_iron_diagnostics(best.atVector, isam.marginalCovariance))
+    if config.gyro_calibration:
+        diag.update(calibration_diagnostics(best.atVector, isam.marginalCovariance, config))
     if not config.smoothed_covariance:
         Ps, Pbs = filtered.cov_att_rad2, filtered.cov_bias_rad2_s2
     diag["wall_time_s"] = time.perf_counter() - t_start

@@ -37,6 +37,16 @@ UNKNOWN_BIAS_PRIOR_RAD_S = math.radians(3.0)   # consumer MEMS datasheets: zero-
 UNKNOWN_BIAS_PRIOR_SOURCE = ("default: an unknown MEMS gyro's turn-on spread (datasheets: zero-rate offset up to "
                              "+-5 deg/s)")
 FIELD_MODELS = ("auto", "igrf", "local")
+CALIBRATION_MODES = ("auto", "on", "off")
+# the calibration priors of a gyro we do not know (factors/gyro_calibration.py), each printed as "default"
+UNKNOWN_SCALE_SIGMA = 0.03                  # consumer MEMS datasheets: scale tolerance +-3..5 % (bounds)
+UNKNOWN_MISALIGN_SIGMA_RAD = 0.02           # cross-axis sensitivity +-2..3 % plus an unknown mounting
+UNKNOWN_TIME_OFFSET_SIGMA_S = 0.05          # no low-pass known: a DLPF delay (up to ~45 ms) or a transport lag
+PROFILE_TIME_OFFSET_SIGMA_S = 0.02          # a profile's low-pass delay is removed; its model's error is left
+# "auto" switches the calibration state on when the motion excites it: the scale / cross-axis rate error it
+# would remove (prior sigma x the log's RMS rate) is at least this many times the gyro's white noise over a
+# keyframe (nd / sqrt(keyframe_dt)), the smallest rate error the graph resolves in one interval
+AUTO_EXCITATION_RATIO = 3.0
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
 # magDipTh 10 deg, magCurrentTau 0.05 s ~ a 0.1 s moving mean, magMinUndisturbedTime 0.5 s,
 # magMaxRejectionTime 60 s); fusion/estimators/gates.py and graph.GraphBuilder._dip_gate
@@ -61,10 +71,16 @@ class RunOptions:
     declination_deg: Optional[float] = None
     gravity: bool = True
     field_model: str = "auto"             # auto: local field on the ground for an unknown sensor, IGRF in orbit
+    gyro_calibration: str = "auto"        # gyro scale / cross-axis state: auto (on when the motion excites it) | on | off
+    gyro_time_offset: Optional[bool] = None   # also the gyro-magnetometer time offset; None: when calibrating a
+                                              # gyro we have no profile for (no low-pass delay known)
 
     def __post_init__(self):
         if self.field_model not in FIELD_MODELS:
             raise ConfigError(f"field_model: expected one of {', '.join(FIELD_MODELS)}, got {self.field_model!r}")
+        if self.gyro_calibration not in CALIBRATION_MODES:
+            raise ConfigError(f"gyro_calibration: expected one of {', '.join(CALIBRATION_MODES)}, got "
+                              f"{self.gyro_calibration!r}")
 
 
 @dataclass(frozen=True)
@@ -258,6 +274,11 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         rows.append(grow)
         if gsig is not None:
             over["gravity_sigma_rad"] = gsig
+    # --- gyro calibration state (scale, cross-axis, time offset): factors/gyro_calibration.py
+    crows, cover = _calibration(meas, options, gp if gyro_name is not None else None, gyro_name, gyro_nd, kf_dt,
+                                over.get("mag_model", base.mag_model), options.hard_iron)
+    rows += crows
+    over.update(cover)
     kw = dict(gyro_delay_s=delay, gyro_noise_density_rad_s_sqrt_hz=gyro_nd,
               gyro_bias_rw_rad_s2_sqrt_hz=max(rw, 1e-9), gyro_bias_prior_sigma_rad_s=max(prior, 1e-6),
               mag_sigma_T=mag_sigma)
@@ -274,6 +295,63 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         warns.append(f"{meas.source}: the log names no sensor profile we have ({what}): model numbers estimated from "
                      f"the data or defaults, each with its source under 'model' in the summary")
     return Setup(config, tuple(rows), tuple(warns), (gyro_name, mag_name))
+
+
+def excitation(meas: Measurements) -> float:
+    """The log's RMS gyro rate (rad/s): what a scale / cross-axis error multiplies."""
+    w = meas.omega_body_rad_s[np.all(np.isfinite(meas.omega_body_rad_s), axis=1)]
+    return float(np.sqrt(np.mean(np.sum(w**2, axis=1)))) if len(w) else 0.0
+
+
+def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd: float, kf_dt_s: float,
+                 mag_model: str, hard_iron: bool):
+    """(ModelNumber rows, EstimatorConfig overrides) of the gyro calibration state."""
+    rows = []
+    scale, misalign = None, None
+    if gp is not None:
+        scale, misalign = gp.scale_error_sigma, gp.misalignment_sigma_rad
+    scale_src = f"profile {gyro_name}" if scale is not None else (
+        "default: an unknown MEMS gyro's scale tolerance" + (f" (profile {gyro_name} gives none)" if gyro_name else ""))
+    mis_src = f"profile {gyro_name}" if misalign is not None else (
+        "default: an unknown MEMS gyro's cross-axis sensitivity and mounting" + (
+            f" (profile {gyro_name} gives none)" if gyro_name else ""))
+    scale = UNKNOWN_SCALE_SIGMA if scale is None else scale
+    misalign = UNKNOWN_MISALIGN_SIGMA_RAD if misalign is None else misalign
+    if gyro_name is not None:
+        toff, toff_src = PROFILE_TIME_OFFSET_SIGMA_S, (f"profile {gyro_name}: its low-pass delay is removed, this "
+                                                       f"much is left for the delay model's error")
+    else:
+        toff, toff_src = UNKNOWN_TIME_OFFSET_SIGMA_S, "default: no low-pass known (a DLPF delay or a transport lag)"
+    rms = excitation(meas)
+    need = AUTO_EXCITATION_RATIO * gyro_nd / math.sqrt(kf_dt_s)
+    if options.gyro_calibration == "auto":
+        on = scale * rms >= need
+        why = (f"auto: the log's RMS rate {math.degrees(rms):.3g} deg/s x the {scale:.2g} scale prior = "
+               f"{math.degrees(scale * rms):.2g} deg/s, {'at or above' if on else 'below'} {AUTO_EXCITATION_RATIO:g} x the "
+               f"gyro noise over a keyframe ({math.degrees(need):.2g} deg/s)")
+    else:
+        on = options.gyro_calibration == "on"
+        why = f"--gyro-calibration {options.gyro_calibration}"
+    rows.append(ModelNumber("gyro_calibration", "on" if on else "off", "", why))
+    if not on:
+        if options.gyro_time_offset:
+            raise ConfigError("--gyro-time-offset: the time offset lives in the calibration state; expected "
+                              "--gyro-calibration on (or auto on an exciting log), got it off")
+        return rows, {"gyro_calibration": False}
+    toff_on = options.gyro_time_offset if options.gyro_time_offset is not None else gyro_name is None
+    toff_why = "as asked" if options.gyro_time_offset is not None else (
+        "default for a gyro we have no profile for" if gyro_name is None else "not by default for a profile gyro")
+    if toff_on and (mag_model != "field" or hard_iron):
+        if options.gyro_time_offset:
+            raise ConfigError(f"--gyro-time-offset: estimated in the 3-D field factors; expected --mag-model field "
+                              f"without --hard-iron, got mag_model {mag_model!r}, hard_iron {hard_iron}")
+        toff_on, toff_why = False, f"not with mag_model {mag_model!r}" + (" and a hard-iron state" if hard_iron else "")
+    rows.append(ModelNumber("gyro_scale_prior_sigma", 100.0 * scale, "%", scale_src))
+    rows.append(ModelNumber("gyro_misalignment_prior_sigma", math.degrees(misalign), "deg", mis_src))
+    rows.append(ModelNumber("gyro_time_offset_prior_sigma", toff * 1e3, "ms",
+                            toff_src + f"; {'estimated' if toff_on else 'not estimated'} ({toff_why})"))
+    return rows, {"gyro_calibration": True, "calib_scale_prior_sigma": scale, "calib_misalign_prior_sigma_rad": misalign,
+                  "calib_time_offset_prior_sigma_s": toff, "gyro_time_offset": bool(toff_on)}
 
 
 def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, from_data: bool):

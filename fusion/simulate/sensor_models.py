@@ -4,7 +4,8 @@ the profiles of ``fusion.sensors`` (datasheet values, SI units).
 Gyro model, at the gyro sample times t_k (constant rate f = 1 / dt):
 
     bias_k      = bias_0 + sum_{j <= k} sigma_rw sqrt(dt_j) n_j        (rate random walk)
-    raw_k       = omega_true_k + bias_k + noise_density sqrt(f) m_k     (white rate noise)
+    raw_k       = S omega_true_k + bias_k + noise_density sqrt(f) m_k   (white rate noise; S the profile's
+                                                                         ``sensitivity``: scale / cross-axis)
     filtered    = lowpass(raw)       Butterworth, order ``lowpass_order`` at ``lowpass_hz``, started at
                                      rest on raw_0 (no start-up transient)
     omega_meas  = lsb round(filtered / lsb), clipped to the signed ``bits`` range  (if ``quantize``)
@@ -155,7 +156,10 @@ class GyroModel:
         """Corrupt a true body rate (N, 3) at ``t_ns`` (int64, continuing the previous call's stamps)."""
         p = self.profile
         bias = self.bias_at(t_ns)
-        raw = omega_true_body_rad_s + bias + self._rng_noise.standard_normal((len(bias), 3)) * self._sigma_white_rad_s
+        sensed = np.asarray(omega_true_body_rad_s, dtype=float)
+        if not np.array_equal(p.sensitivity, np.eye(3)):      # scale-factor and cross-axis errors
+            sensed = sensed @ p.sensitivity.T
+        raw = sensed + bias + self._rng_noise.standard_normal((len(bias), 3)) * self._sigma_white_rad_s
         if self._ba is not None and len(raw):
             b, a = self._ba
             if self._zi is None:
