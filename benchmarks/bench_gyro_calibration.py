@@ -7,7 +7,13 @@ Rows (best of ``--repeats`` of ``--n`` calls, microseconds per call, in this run
 - magnetometer: ``moved_samples`` + one time_offset_field_factor linearisation for ``--mag-hz`` samples,
   against that many MagFactor1 linearisations.
 
-Usage: ``python benchmarks/bench_gyro_calibration.py [--gyro-hz 100] [--mag-hz 10] [--n 200] [--repeats 5]``
+With ``--orbit S``: the whole estimator on the simulated orbit (``fusion simulate --scenario orbit --duration S
+--seed 1``, the thesis's sensors) with the calibration state off and on (``--gyro-calibration``), wall time and
+attitude RMS of each (isam2 by default, ``--estimator``); ``--inject`` gives the simulated gyro +0.8 % scale on x,
+-0.5 % on z and 0.3 % cross-axis terms. 3600 s is the issue-17 hour (minutes with the state on).
+
+Usage: ``python benchmarks/bench_gyro_calibration.py [--gyro-hz 100] [--mag-hz 10] [--n 200] [--repeats 5]
+[--orbit 3600 [--estimator isam2] [--inject]]``
 """
 from __future__ import annotations
 
@@ -43,7 +49,12 @@ def main(argv=None):
     ap.add_argument("--mag-hz", type=int, default=10)
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--orbit", type=float, default=None, metavar="S", help="whole-estimator run on an S-second orbit")
+    ap.add_argument("--estimator", default="isam2")
+    ap.add_argument("--inject", action="store_true", help="gyro scale / cross-axis errors in the simulated orbit")
     a = ap.parse_args(argv)
+    if a.orbit:
+        return orbit_run(a.orbit, a.estimator, a.inject)
     rng = np.random.default_rng(1)
     nd, dt = 1e-4, 1.0 / a.gyro_hz
     w = rng.normal(0, 1, (a.gyro_hz, 3))
@@ -78,6 +89,30 @@ def main(argv=None):
     print(f"per keyframe of 1 s: {a.gyro_hz} Hz gyro, {a.mag_hz} Hz magnetometer (us, best of {a.repeats})")
     for name, us in rows:
         print(f"  {name:<58s} {us:9.1f}")
+
+
+INJECTED_SENSITIVITY = np.eye(3) + np.array([[0.008, 0.003, 0.0], [0.0, 0.0, 0.003], [-0.003, 0.0, -0.005]])
+
+
+def orbit_run(duration_s: float, estimator: str, inject: bool) -> None:
+    """Wall time and accuracy of ``estimator`` on the simulated orbit with the calibration state off and on."""
+    import dataclasses
+    from fusion import api
+    from fusion.sensors import MPU6050
+    from fusion.simulate import simulate
+    gp = dataclasses.replace(MPU6050, sensitivity=INJECTED_SENSITIVITY) if inject else MPU6050
+    meas = simulate("orbit", duration_s=duration_s, seed=1, gyro_profile=gp)
+    print(f"orbit {duration_s:.0f} s, seed 1, {estimator}{', injected scale / cross-axis' if inject else ''}")
+    for mode in ("off", "on"):
+        t = time.perf_counter()
+        run = api.estimate(meas, estimator, check=False, gyro_calibration=mode)
+        wall = time.perf_counter() - t
+        acc = run.summary["accuracy"]
+        print(f"  calibration {mode}: {wall:7.1f} s wall, attitude RMS {acc['attitude_rms_deg']:.4f} deg, NEES "
+              f"{acc['nees_mean']:.2f}, final bias error " + ", ".join(f"{x:+.1f}" for x in acc["bias_error_final_deg_h"])
+              + " deg/h")
+        for c in (run.summary.get("gyro_calibration") or {}).get("components", []):
+            print(f"      {c['name']:13s} {c['value']:+.3f} +- {c['sigma']:.3f} {c['unit']} ({c['status']})")
 
 
 if __name__ == "__main__":

@@ -42,7 +42,8 @@ def calibration_summary(diagnostics: dict) -> dict | None:
         rows.append({"name": name, "value": c["value"] * k, "sigma": c["sigma"] * k,
                      "prior_sigma": c["prior_sigma"] * k, "unit": unit, "status": status,
                      "sigma_over_prior": c["sigma"] / c["prior_sigma"]})
-    return {"components": rows, "shrink_threshold": cal["shrink_threshold"],
+    out_note = {"note": cal["note"]} if cal.get("note") else {}
+    return {**out_note, "components": rows, "shrink_threshold": cal["shrink_threshold"],
             "convention": "corrections: omega_calibrated = (I + M) omega_measured - bias; a gyro reading 1 % high "
                           "has scale -1 %; time offset: gyro stamps lag the magnetometer's by it",
             "correction_matrix": cal["correction_matrix"]}
@@ -55,6 +56,8 @@ def calibration_rows(s: dict) -> list[tuple[str, str]]:
         return []
     rows = [("gyro calibration", f"corrections with 1-sigma (marginals); unobservable: sigma > "
                                  f"{cal['shrink_threshold']:g} x prior")]
+    if cal.get("note"):
+        rows.append(("  note", cal["note"]))
     for c in cal["components"]:
         rows.append((f"  {c['name']} [{c['unit']}]", f"{c['value']:+.3f} +- {c['sigma']:.3f} (prior {c['prior_sigma']:.3g}, "
                                                        f"sigma/prior {c['sigma_over_prior']:.2f}) {c['status']}"))

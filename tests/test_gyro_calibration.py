@@ -329,10 +329,11 @@ MAG_SIGMA_T = 100e-9
 E_INJECT = np.array([[0.008, 0.003, 0.0], [0.0, 0.0, 0.003], [-0.003, 0.0, -0.005]])
 
 
-def _log(rng, omega_fn, duration_s=60.0, sensitivity=np.eye(3)):
+def _log(rng, omega_fn, duration_s=60.0, sensitivity=np.eye(3), mag_offset_s=0.0):
     """A ground log (gyro + accelerometer at 100 Hz, magnetometer at 20 Hz) of a sensor turning about its
     centre in a constant field, with truth: ZOH truth R_k+1 = R_k Exp(omega_k dt) (what the graph integrates
-    with gyro_delay_s = 0), gyro = sensitivity @ omega + bias + white noise."""
+    with gyro_delay_s = 0), gyro = sensitivity @ omega + bias + white noise; the magnetometer sample stamped
+    t_m saw the attitude at gyro-clock time t_m + mag_offset_s (factors/mag_time_offset.py's dt)."""
     n = int(round(duration_s / DT_S))
     t_s = np.arange(n) * DT_S
     w_true = omega_fn(t_s)
@@ -344,14 +345,15 @@ def _log(rng, omega_fn, duration_s=60.0, sensitivity=np.eye(3)):
     bias = np.array([0.004, -0.003, 0.002])                        # rad/s (0.2 deg/s class)
     gyro = w_true @ np.asarray(sensitivity).T + bias + rng.normal(0.0, ND / math.sqrt(DT_S), (n, 3))
     accel = np.einsum("nji,j->ni", Rs, -G_NED) + rng.normal(0.0, 0.01, (n, 3))
-    t_m = np.arange(0.004, duration_s - 0.02, 0.05)
-    k = np.floor(t_m / DT_S).astype(int)
-    Rm = Rs[k] @ Rotation.from_rotvec(w_true[k] * (t_m - k * DT_S)[:, None]).as_matrix()
+    t_m = np.arange(0.104, duration_s - 0.1, 0.05)
+    tg = t_m + mag_offset_s
+    k = np.floor(tg / DT_S).astype(int)
+    Rm = Rs[k] @ Rotation.from_rotvec(w_true[k] * (tg - k * DT_S)[:, None]).as_matrix()
     b = np.einsum("nji,j->ni", Rm, B_NED_T) + rng.normal(0.0, MAG_SIGMA_T, (len(t_m), 3))
     t0 = 1_780_272_000_000_000_000
     g_ns = t0 + np.round(t_s * 1e9).astype(np.int64)
     m_ns = t0 + np.round(t_m * 1e9).astype(np.int64)
-    truth = Truth(frame="ned", attitude_t_ns=m_ns, q_ref_body_wxyz=Rotation.from_matrix(Rm).as_quat(scalar_first=True),
+    truth = Truth(frame="ned", attitude_t_ns=t0 + np.round(tg * 1e9).astype(np.int64), q_ref_body_wxyz=Rotation.from_matrix(Rm).as_quat(scalar_first=True),
                   bias_t_ns=g_ns[[0, -1]], gyro_bias_body_rad_s=np.tile(bias, (2, 1)))
     return Measurements(gyro_t_ns=g_ns, omega_body_rad_s=gyro, mag_t_ns=m_ns, b_body_T=b, accel_body_m_s2=accel,
                         site=Site(lat_deg=19.43, lon_deg=-99.13, alt_m=2240.0), truth=truth, source="test:tumble")
@@ -384,7 +386,7 @@ def test_graph_recovers_injected_scale_and_cross_axis(estimator):
     # iSAM2 without its innovation gate: on this 1 rad/s tumble the gate rejects 60 % of the samples even of a
     # perfect gyro with the calibration state off (720 of 1200; a gate issue of its own, not the state's), and
     # the rejected set differs from the batch's, which has no gate
-    cfg = _config(True).replace(innovation_gate=estimator != "isam2")
+    cfg = _config(True).replace(innovation_gate=estimator == "batch")
     est = get_estimator(estimator)(meas, cfg)
     comps = _components(est)
     # the state is the correction (I + M) = sensitivity^-1 = I - E + E^2 - ...: first order -E, the E^2 terms
@@ -404,6 +406,41 @@ def test_graph_recovers_injected_scale_and_cross_axis(estimator):
     assert acc_on["attitude_rms_deg"] < acc_off["attitude_rms_deg"], (acc_on["attitude_rms_deg"], acc_off["attitude_rms_deg"])
     # NEES of a 3-dof error: mean 3 if consistent; 6 allows the settle-in and the field's few samples a keyframe
     assert acc_on["nees_mean"] < 6.0, acc_on["nees_mean"]
+
+
+def test_fixed_lag_carries_the_calibration_state():
+    """The fixed-lag loop re-stamps C(0) (never marginalised) and reports it, with the summary's warning. Its
+    number is a filter's and biased: the magnetometer samples stay carried by the C point of their time (no
+    re-build pass), so on this log scale_x ends at -0.0068 +- 0.0001 (injected -0.008) and scale_z at +0.0031
+    +- 0.0001 (injected +0.005), many of its sigmas off (README "Gyro calibration"). Asserted: the plumbing
+    (the state moved from its prior mean 0 with the right sign by more than half the injected error, its
+    sigma far below the prior) and the note that says not to trust the number."""
+    meas = _log(np.random.default_rng(11), _tumbling, sensitivity=np.eye(3) + E_INJECT)
+    est = get_estimator("fixed-lag")(meas, _config(True).replace(innovation_gate=False))
+    comps = _components(est)
+    for name, want in (("scale_x", -0.008), ("scale_z", 0.005)):
+        c = comps[name]
+        assert c["observable"] and c["sigma"] < 0.05 * c["prior_sigma"], c
+        assert 0.5 * abs(want) < abs(c["value"]) < 1.5 * abs(want) and np.sign(c["value"]) == np.sign(want), c
+    assert "biased" in est.diagnostics["gyro_calibration"]["note"]
+
+
+@pytest.mark.parametrize("estimator", ["batch", "isam2"])
+def test_graph_recovers_the_gyro_magnetometer_time_offset(estimator):
+    dt_true_s = 0.020                            # the magnetometer's sample is 20 ms older on the gyro's clock
+    meas = _log(np.random.default_rng(15), _tumbling, mag_offset_s=dt_true_s)
+    cfg = _config(True).replace(gyro_time_offset=True, calib_time_offset_prior_sigma_s=0.05,
+                                innovation_gate=estimator == "batch")
+    est = get_estimator(estimator)(meas, cfg)
+    c = _components(est)["time_offset_s"]
+    assert c["estimated"] and c["observable"], c
+    # within 3 sigma, and that sigma inside issue 16's 2 ms (at ~1 rad/s a 1 ms offset turns a sample 0.06 deg)
+    assert abs(c["value"] - dt_true_s) < 3 * c["sigma"], c
+    assert c["sigma"] < 0.002, c
+    # ignoring the offset costs accuracy: 20 ms at ~1 rad/s puts each sample ~1 deg off its attitude
+    acc_on = accuracy(est, meas)["attitude_rms_deg"]
+    acc_off = accuracy(get_estimator(estimator)(meas, cfg.replace(gyro_time_offset=False)), meas)["attitude_rms_deg"]
+    assert acc_on < acc_off, (acc_on, acc_off)
 
 
 def test_rotation_about_one_axis_leaves_the_others_unobservable():

@@ -13,7 +13,7 @@ import gtsam
 from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import GraphBuilder, base_diagnostics, isam2_params
+from fusion.estimators.graph import GraphBuilder, base_diagnostics, calibration_diagnostics, isam2_params
 from fusion.estimators.problem import build_problem
 from fusion.estimators.isam2 import IncrementalGraph
 from fusion.types import Estimate, Measurements
@@ -35,5 +35,10 @@ def estimate_fixed_lag(meas: Measurements, config: EstimatorConfig, progress: Pr
     diag = base_diagnostics(prob, al, config)
     diag["latency"] = loop.latency_stats()
     diag["lag_s"] = config.lag_s
+    if config.gyro_calibration:        # C(0) at the end of the log (re-stamped: never marginalised out)
+        diag.update(calibration_diagnostics(loop.solver.calculateEstimateVector, loop.solver.marginalCovariance, config))
+        diag["gyro_calibration"]["note"] = (
+            "fixed-lag: a filter's calibration, biased and overconfident (the magnetometer samples stay carried by "
+            "the calibration point of their time; no re-build pass): use isam2 or batch for the numbers")
     diag["wall_time_s"] = time.perf_counter() - t_start
     return loop.filtered_estimate("fixed-lag", diag)

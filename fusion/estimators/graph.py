@@ -317,10 +317,13 @@ class GraphBuilder:
             for i, (m, bref, s) in enumerate(zip(moved, b_ref, sig)):
                 graph.add(magnetometer.hard_iron_field_factor(R(j), H(0), m, bref, to_end[i], float(s)))
         elif carried is not None:
-            # one factor for the keyframe's samples; Gaussian: a Huber on the stacked 3M residual would weigh
-            # the whole keyframe by one norm (mag_time_offset's docstring), the gates above took the outliers
+            # one factor for the keyframe's M samples. Its Huber weighs the whole stacked 3M residual by one norm
+            # (mag_time_offset's docstring), so its threshold is the chi-square(3M) mean + 3 sigma of a clean
+            # keyframe, sqrt(3M + 3 sqrt(6M)): a clean keyframe is Gaussian, a disturbed one down-weighted whole
+            m = len(b_ref)
+            k_eff = math.sqrt(3 * m + 3 * math.sqrt(6 * m)) if cfg.mag_huber_k > 0 else 0.0
             graph.add(mto.time_offset_field_factor(R(j), B(j - 1), C(0), carried, b_ref, sig, bias_hat,
-                                                   self.calib_hat))
+                                                   self.calib_hat, huber_k=k_eff))
         else:
             for f in magnetometer.field_factors(R(j), moved, b_ref, sig, cfg.mag_huber_k):
                 graph.add(f)
@@ -435,8 +438,11 @@ def isam2_params(config: EstimatorConfig) -> gtsam.ISAM2Params:
     tmap.insert(("r", np.full(3, config.relin_threshold_rot_rad)))
     tmap.insert(("b", np.full(3, config.relin_threshold_bias_rad_s)))
     tmap.insert(("h", np.full(3, 1.0)))          # hard-iron state, nT
-    # calibration state: 1e-4 (0.01 % scale, 0.006 deg cross-axis) and 0.1 ms time offset
-    tmap.insert(("c", np.full(gc.CALIB_DIM, 1e-4)))
+    # calibration state: 1e-3 (0.1 % scale, 0.06 deg cross-axis; 1 ms time offset). The factors take C
+    # through the preintegrated first-order model about calib_hat whatever the linearisation point, so only
+    # their Jacobians' Jr / Jr^-1 terms move with it; C is in every interval factor, so each relinearisation
+    # of C relinearises them all (measured: 1e-4 made a 20-min orbit 27x slower than without the state)
+    tmap.insert(("c", np.full(gc.CALIB_DIM, 1e-3)))
     params.setRelinearizeThreshold(tmap)
     params.relinearizeSkip = config.relinearize_skip
     params.findUnusedFactorSlots = True   # passing own params silently turns it off (GTSAM_NOTES)

@@ -44,9 +44,12 @@ UNKNOWN_MISALIGN_SIGMA_RAD = 0.02           # cross-axis sensitivity +-2..3 % pl
 UNKNOWN_TIME_OFFSET_SIGMA_S = 0.05          # no low-pass known: a DLPF delay (up to ~45 ms) or a transport lag
 PROFILE_TIME_OFFSET_SIGMA_S = 0.02          # a profile's low-pass delay is removed; its model's error is left
 # "auto" switches the calibration state on when the motion excites it: the scale / cross-axis rate error it
-# would remove (prior sigma x the log's RMS rate) is at least this many times the gyro's white noise over a
-# keyframe (nd / sqrt(keyframe_dt)), the smallest rate error the graph resolves in one interval
-AUTO_EXCITATION_RATIO = 3.0
+# would remove that a bias cannot absorb (prior sigma x the rate's variation about its mean: a constant rate
+# times a scale error IS a bias) is at least this many times the gyro's white noise over a keyframe
+# (nd / sqrt(keyframe_dt)). Measured on the thesis orbit (a 4.7 deg/s tumble varying by 0.98 deg/s: ratio
+# ~1): the state gained nothing there even with 0.8 % scale errors injected (0.1321 vs 0.1333 deg RMS over
+# 1200 s) and cost accuracy over 300 s (0.056 -> 0.075 deg); 10 keeps such logs off with a margin
+AUTO_EXCITATION_RATIO = 10.0
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
 # magDipTh 10 deg, magCurrentTau 0.05 s ~ a 0.1 s moving mean, magMinUndisturbedTime 0.5 s,
 # magMaxRejectionTime 60 s); fusion/estimators/gates.py and graph.GraphBuilder._dip_gate
@@ -298,9 +301,10 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
 
 
 def excitation(meas: Measurements) -> float:
-    """The log's RMS gyro rate (rad/s): what a scale / cross-axis error multiplies."""
+    """The variation of the log's gyro rate about its mean (rad/s, sqrt of the summed per-axis variances):
+    what a scale / cross-axis error multiplies that the bias state cannot absorb."""
     w = meas.omega_body_rad_s[np.all(np.isfinite(meas.omega_body_rad_s), axis=1)]
-    return float(np.sqrt(np.mean(np.sum(w**2, axis=1)))) if len(w) else 0.0
+    return float(np.sqrt(np.sum(np.var(w, axis=0)))) if len(w) > 1 else 0.0
 
 
 def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd: float, kf_dt_s: float,
@@ -326,7 +330,7 @@ def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd
     need = AUTO_EXCITATION_RATIO * gyro_nd / math.sqrt(kf_dt_s)
     if options.gyro_calibration == "auto":
         on = scale * rms >= need
-        why = (f"auto: the log's RMS rate {math.degrees(rms):.3g} deg/s x the {scale:.2g} scale prior = "
+        why = (f"auto: the log's rate variation {math.degrees(rms):.3g} deg/s x the {scale:.2g} scale prior = "
                f"{math.degrees(scale * rms):.2g} deg/s, {'at or above' if on else 'below'} {AUTO_EXCITATION_RATIO:g} x the "
                f"gyro noise over a keyframe ({math.degrees(need):.2g} deg/s)")
     else:
