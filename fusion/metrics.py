@@ -11,6 +11,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from fusion.calibration_summary import calibration_rows, calibration_summary
 from fusion.frames import cone_angle_deg, quat_wxyz_to_rotation
 from fusion.types import Estimate, Measurements, Reference, Truth
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
@@ -250,7 +251,6 @@ def summary(est: Estimate, meas: Measurements, config) -> dict:
         "observability": observability(est, meas, config),
         "diagnostics": _jsonable(est.diagnostics),
     }
-    from fusion.report import calibration_summary      # here: fusion.report imports this module
     cal = calibration_summary(est.diagnostics)
     if cal is not None:
         out["gyro_calibration"] = cal
@@ -291,7 +291,6 @@ def summary_rows(s: dict) -> list[tuple[str, str]]:
     for m in s.get("model") or []:
         from fusion.estimators.setup import ModelNumber
         rows.append((f"  {m['name']}", ModelNumber(**m).text()))
-    from fusion.report import calibration_rows
     rows += calibration_rows(s)
     acc = s.get("accuracy")
     if acc:

@@ -472,7 +472,10 @@ def test_setup_auto_switch_and_summary_rows():
     from fusion import api
     from fusion.metrics import summary_rows
     meas = _log(np.random.default_rng(13), _tumbling, duration_s=30.0, sensitivity=np.eye(3) + E_INJECT)
-    run = api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0)
+    default = {m["name"]: m for m in api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0
+                                                   ).summary["model"]}
+    assert default["gyro_calibration"]["value"] == "off"             # the default (README "Gyro calibration")
+    run = api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0, gyro_calibration="auto")
     model = {m["name"]: m for m in run.summary["model"]}
     # the log names no sensor: auto compares the 3 % default scale prior x ~0.8 rad/s RMS rate with the noise
     assert model["gyro_calibration"]["value"] == "on" and model["gyro_calibration"]["source"].startswith("auto")
@@ -483,8 +486,8 @@ def test_setup_auto_switch_and_summary_rows():
     text = dict(summary_rows(run.summary))
     assert "  scale_x [%]" in text and ("observable" in text["  scale_x [%]"])
     still = _log(np.random.default_rng(14), lambda t: np.zeros((len(t), 3)), duration_s=30.0)
-    model = {m["name"]: m for m in api.estimate(still, "batch", check=False, frame="ned",
-                                                declination_deg=0.0).summary["model"]}
+    model = {m["name"]: m for m in api.estimate(still, "batch", check=False, frame="ned", declination_deg=0.0,
+                                                gyro_calibration="auto").summary["model"]}
     assert model["gyro_calibration"]["value"] == "off", model["gyro_calibration"]
 
 

@@ -74,7 +74,8 @@ class RunOptions:
     declination_deg: Optional[float] = None
     gravity: bool = True
     field_model: str = "auto"             # auto: local field on the ground for an unknown sensor, IGRF in orbit
-    gyro_calibration: str = "auto"        # gyro scale / cross-axis state: auto (on when the motion excites it) | on | off
+    gyro_calibration: str = "off"         # gyro scale / cross-axis state: off (default: README "Gyro calibration"
+                                          # measures why) | on | auto (on when the motion excites it)
     gyro_time_offset: Optional[bool] = None   # also the gyro-magnetometer time offset; None: when calibrating a
                                               # gyro we have no profile for (no low-pass delay known)
 
@@ -335,7 +336,7 @@ def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd
                f"gyro noise over a keyframe ({math.degrees(need):.2g} deg/s)")
     else:
         on = options.gyro_calibration == "on"
-        why = f"--gyro-calibration {options.gyro_calibration}"
+        why = f"--gyro-calibration {options.gyro_calibration}" + (" (the default)" if not on else "")
     rows.append(ModelNumber("gyro_calibration", "on" if on else "off", "", why))
     if not on:
         if options.gyro_time_offset:
