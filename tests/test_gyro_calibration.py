@@ -317,7 +317,7 @@ def test_bad_input_messages():
 
 # ----------------------------------------------------------------------------- in the estimators (GraphBuilder)
 
-from fusion.estimators import get_estimator, graph              # noqa: E402
+from fusion.estimators import get_estimator                     # noqa: E402
 from fusion.estimators.base import EstimatorConfig              # noqa: E402
 from fusion.metrics import accuracy                             # noqa: E402
 from fusion.types import Measurements, Site, Truth              # noqa: E402
@@ -386,10 +386,8 @@ def test_graph_recovers_injected_scale_and_cross_axis(estimator):
     # iSAM2 without its innovation gate: on this 1 rad/s tumble the gate rejects 60 % of the samples even of a
     # perfect gyro with the calibration state off (720 of 1200; a gate issue of its own, not the state's), and
     # the rejected set differs from the batch's, which has no gate
-    # 0.5 s keyframes: 120 intervals, so two calibration keys (graph.CALIB_SEGMENT_KF) and their between factor
-    cfg = _config(True).replace(innovation_gate=estimator == "batch", keyframe_dt_s=0.5)
+    cfg = _config(True).replace(innovation_gate=estimator == "batch")
     est = get_estimator(estimator)(meas, cfg)
-    assert est.diagnostics["counts"]["keyframes"] > graph.CALIB_SEGMENT_KF + 1
     comps = _components(est)
     # the state is the correction (I + M) = sensitivity^-1 = I - E + E^2 - ...: first order -E, the E^2 terms
     # are < 1e-4, below a fifth of the sigmas asserted below

@@ -14,12 +14,13 @@ import gtsam
 import numpy as np
 
 from factors import B, R
+from factors.gyro_calibration import C
 from fusion import timing
 from fusion.errors import EstimationError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_key, calib_point_error_rad,
+from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_point_error_rad,
                                      calibration_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      initial_values, make_estimate, prior_graph)
 from fusion.estimators.problem import build_problem
@@ -57,8 +58,8 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
     keyframe's frame) about ``bias_hat[k]`` (None: zero), and initial values (``init``, else the gyro
     dead-reckoning from the alignment)."""
     builder = GraphBuilder(prob, config)
-    if calib_hat is not None:           # the calibration point of the previous pass (graph.py: C(s), per interval)
-        builder.calib_hat = np.asarray(calib_hat[0], dtype=float)
+    if calib_hat is not None:           # the calibration point of the previous pass (graph.py: C(0))
+        builder.calib_hat = np.asarray(calib_hat, dtype=float)
     graph = prior_graph(prob, builder, al)
     values = initial_values(al, config) if init is None else gtsam.Values(init)
     if init is None and bias_hat is not None:
@@ -66,8 +67,6 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
     Rk = gtsam.Rot3(al.R_ref_body0)
     K = prob.n_keyframes
     for k in range(K - 1):
-        if calib_hat is not None:
-            builder.calib_hat = np.asarray(calib_hat[k], dtype=float)
         g, dR = builder.interval(k, np.zeros(3) if bias_hat is None else bias_hat[k])
         graph.push_back(g)
         if init is None:
@@ -75,9 +74,6 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
             Rk = reset if reset is not None else Rk.compose(dR)
             values.insert(R(k + 1), Rk)
             values.insert(B(k + 1), np.zeros(3) if bias_hat is None else bias_hat[k + 1])
-            ck = builder.new_calib_key(k)
-            if ck is not None:
-                values.insert(ck, builder.calib_hat.copy())
         if progress is not None and k % 200 == 0:
             progress(k + 1, 2 * K)
     return graph, values
@@ -119,12 +115,12 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
                                        np.zeros_like(b_new[:-1]) if bias_hat is None else bias_hat[:-1])
             bias_hat, init = b_new, result
             stale = np.any(off > BIAS_POINT_TOL_RAD)
-            if config.gyro_calibration:      # and the calibration points (graph.calib_point_error_rad)
-                ks = np.arange(K - 1)
-                c_new = np.array([result.atVector(calib_key(int(k))) for k in ks])
+            if config.gyro_calibration:      # and the calibration point C(0) (graph.calib_point_error_rad)
+                c_new = np.asarray(result.atVector(C(0)))
                 c_old = np.zeros_like(c_new) if calib_hat is None else calib_hat
-                stale |= bool(np.any(calib_point_error_rad(GraphBuilder(prob, config), ks, c_new, c_old)
-                                     > CALIB_POINT_TOL_RAD))
+                ks = np.arange(K - 1)
+                stale |= bool(np.any(calib_point_error_rad(GraphBuilder(prob, config), ks, c_new,
+                                                           np.tile(c_old, (len(ks), 1))) > CALIB_POINT_TOL_RAD))
                 calib_hat = c_new
             if not stale:
                 break
@@ -139,7 +135,7 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             Pbs.append(np.asarray(marg.marginalCovariance(B(k))))
         extra = hard_iron_diagnostics(result.atVector, marg.marginalCovariance) if config.hard_iron else {}
         if config.gyro_calibration:
-            extra.update(calibration_diagnostics(result.atVector, marg.marginalCovariance, config, K))
+            extra.update(calibration_diagnostics(result.atVector, marg.marginalCovariance, config))
         seconds["marginals"] = time.perf_counter() - t2
         return Rs, bs, Ps, Pbs, iters, graph.error(result), {"bias_passes": passes, **extra}
 

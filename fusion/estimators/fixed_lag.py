@@ -35,9 +35,8 @@ def estimate_fixed_lag(meas: Measurements, config: EstimatorConfig, progress: Pr
     diag = base_diagnostics(prob, al, config)
     diag["latency"] = loop.latency_stats()
     diag["lag_s"] = config.lag_s
-    if config.gyro_calibration:        # the current calibration key at the end of the log (re-stamped)
-        diag.update(calibration_diagnostics(loop.solver.calculateEstimateVector, loop.solver.marginalCovariance, config,
-                                            prob.n_keyframes))
+    if config.gyro_calibration:        # C(0) at the end of the log (re-stamped: never marginalised out)
+        diag.update(calibration_diagnostics(loop.solver.calculateEstimateVector, loop.solver.marginalCovariance, config))
         diag["gyro_calibration"]["note"] = (
             "fixed-lag: a filter's calibration, biased and overconfident (the magnetometer samples stay carried by "
             "the calibration point of their time; no re-build pass): use isam2 or batch for the numbers")

@@ -16,17 +16,13 @@ Graph, per keyframe interval k -> k+1 (keyframes every ``keyframe_dt_s`` on gyro
     R(0): prior from the alignment (TRIAD / Wahba / single vector with a wide weak axis)
     B(0): prior N(0, turn-on spread)
 
-With ``config.gyro_calibration`` the calibration state (factors/gyro_calibration.py: 3 scale factors,
-6 cross-axis terms, the gyro-magnetometer time offset) joins the graph, with a prior
-N(0, diag(calib_*_prior_sigma^2)) on C(0); every interval's AHRSFactor is swapped for the calibration factor on
-(R(k), R(k+1), B(k), C(s)) preintegrated about the current estimate of C (``GraphBuilder.calib_hat``),
+With ``config.gyro_calibration`` a calibration key C(0) (factors/gyro_calibration.py: 3 scale factors,
+6 cross-axis terms, the gyro-magnetometer time offset) joins the graph once per log, with a prior
+N(0, diag(calib_*_prior_sigma^2)); every interval's AHRSFactor is swapped for the calibration factor on
+(R(k), R(k+1), B(k), C(0)) preintegrated about the current estimate of C (``GraphBuilder.calib_hat``),
 and the magnetometer samples are carried by the calibrated rate. With ``config.gyro_time_offset`` each
-keyframe's field factors become one time-offset field factor on (R(k+1), B(k), C(s))
-(factors/mag_time_offset.py). C(s) is one key per ``CALIB_SEGMENT_KF`` keyframes (s = k // 100), consecutive
-keys tied by a between factor of ``CALIB_SEGMENT_SIGMA_FRACTION`` x the prior sigmas: a calibration constant
-over the log for every practical purpose (an hour allows 6e-3 of the prior's sigma of drift), but the graph
-stays a chain: one key in every interval factor made each iSAM2 update re-eliminate all of them (GTSAM_NOTES:
-"never one constant key"; measured here: a 15-min orbit 38x slower than without the state). Both are CustomFactors: one Python callback per interval (and one per
+keyframe's field factors become one time-offset field factor on (R(k+1), B(k), C(0))
+(factors/mag_time_offset.py). Both are CustomFactors: one Python callback per interval (and one per
 keyframe with the time offset) at each linearisation, the cost README "Gyro calibration" measures.
 
 Magnetometer samples attach to the END keyframe of their interval, so after the update that adds
@@ -69,15 +65,6 @@ def _skew_rows(v: np.ndarray) -> np.ndarray:
     return out
 
 
-CALIB_SEGMENT_KF = 100               # keyframes per calibration key C(s)
-CALIB_SEGMENT_SIGMA_FRACTION = 1e-3  # the between factor C(s) -> C(s+1), a fraction of the prior sigmas
-
-
-def calib_key(k: int) -> int:
-    """The calibration key of interval k (module docstring)."""
-    return C(k // CALIB_SEGMENT_KF)
-
-
 INNOVATION_CHI2_3DOF = 21.1     # chi-square(3) upper 1e-4 tail: a Gaussian sample is rejected 1 in 10,000
 INNOVATION_REOPEN_S = 30.0      # after this long rejecting everything, trust the magnetometer again
 
@@ -116,19 +103,6 @@ class GraphBuilder:
             return w
         return w @ gc.correction_matrix(self.calib_hat).T
 
-    def new_calib_key(self, k: int):
-        """The calibration key interval k opens (its first interval, k > 0), whose value a solver inserts
-        (the current ``calib_hat``), else None."""
-        if self.config.gyro_calibration and k > 0 and k % CALIB_SEGMENT_KF == 0:
-            return calib_key(k)
-        return None
-
-    def _add_calib_between(self, graph, k: int) -> None:
-        if self.new_calib_key(k) is not None:
-            sig = CALIB_SEGMENT_SIGMA_FRACTION * calibration_prior_sigmas(self.config)
-            graph.add(gtsam.BetweenFactorVector(calib_key(k - 1), calib_key(k), np.zeros(gc.CALIB_DIM),
-                                                gtsam.noiseModel.Diagonal.Sigmas(sig)))
-
     def interval_turn_rad(self, k: int) -> float:
         """How far the gyro turned over interval k (rad): what a calibration change rotates it by, per unit."""
         t, w, dt_s = self._interval_gyro(k)
@@ -154,7 +128,6 @@ class GraphBuilder:
         graph = gtsam.NonlinearFactorGraph()
         gap_s = (int(p.kf_t_ns[k + 1]) - int(p.kf_t_ns[k])) * 1e-9
         graph.add(bias_random_walk.bias_between_factor(B(k), B(k + 1), cfg.gyro_bias_rw_rad_s2_sqrt_hz, gap_s))
-        self._add_calib_between(graph, k)
         al = align(p, self.meas, cfg, start_kf=k + 1)
         self.resets[k] = al
         graph.add(priors.attitude_prior_factor(R(k + 1), al.R_ref_body0, al.cov_ref_rad2))
@@ -171,8 +144,7 @@ class GraphBuilder:
         if cfg.gyro_calibration:                # scale / cross-axis state C(0): the calibration factor instead
             cp = gc.preintegrate(w, dt_s, bias_hat, cfg.gyro_noise_density_rad_s_sqrt_hz, self.calib_hat)
             delta_R = gtsam.Rot3(cp.delta_R)
-            graph.add(gc.calibration_factor(cp, R(k), R(k + 1), B(k), calib_key(k)))
-            self._add_calib_between(graph, k)
+            graph.add(gc.calibration_factor(cp, R(k), R(k + 1), B(k), C(0)))
         else:
             pim = gyro.preintegrate(self.params, w, dt_s, bias_hat)
             delta_R = pim.deltaRij()
@@ -350,7 +322,7 @@ class GraphBuilder:
             # keyframe, sqrt(3M + 3 sqrt(6M)): a clean keyframe is Gaussian, a disturbed one down-weighted whole
             m = len(b_ref)
             k_eff = math.sqrt(3 * m + 3 * math.sqrt(6 * m)) if cfg.mag_huber_k > 0 else 0.0
-            graph.add(mto.time_offset_field_factor(R(j), B(j - 1), calib_key(j - 1), carried, b_ref, sig, bias_hat,
+            graph.add(mto.time_offset_field_factor(R(j), B(j - 1), C(0), carried, b_ref, sig, bias_hat,
                                                    self.calib_hat, huber_k=k_eff))
         else:
             for f in magnetometer.field_factors(R(j), moved, b_ref, sig, cfg.mag_huber_k):
@@ -418,13 +390,11 @@ def calibration_prior_sigmas(config: EstimatorConfig) -> np.ndarray:
                            config.calib_time_offset_prior_sigma_s)
 
 
-def calibration_diagnostics(value_fn, marginal_fn, config: EstimatorConfig, n_keyframes: int) -> dict:
-    """The calibration state (its last key: all the log's information reaches it through the near-constant
-    chain) with 1-sigma from the marginals, each component flagged unobservable when its posterior sigma is
+def calibration_diagnostics(value_fn, marginal_fn, config: EstimatorConfig) -> dict:
+    """C(0) with 1-sigma from the marginals, each component flagged unobservable when its posterior sigma is
     not below ``gc.OBSERVABLE_SHRINK`` x its prior sigma (the motion did not excite it), for the summary."""
-    key = calib_key(max(n_keyframes - 2, 0))
-    c = np.asarray(value_fn(key), dtype=float)
-    cov = np.asarray(marginal_fn(key), dtype=float)
+    c = np.asarray(value_fn(C(0)), dtype=float)
+    cov = np.asarray(marginal_fn(C(0)), dtype=float)
     comps = gc.observability(c, cov, calibration_prior_sigmas(config))
     rows = []
     for i, comp in enumerate(comps):
@@ -439,13 +409,13 @@ def calibration_diagnostics(value_fn, marginal_fn, config: EstimatorConfig, n_ke
 CALIB_POINT_TOL_RAD = 1e-5      # as bias_point.BIAS_POINT_TOL_RAD: a re-build when C's point turns an interval more
 
 
-def calib_point_error_rad(builder: "GraphBuilder", intervals, c_solved, c_hat) -> np.ndarray:
-    """Per interval k (rows of ``c_solved`` / ``c_hat`` alike): the rotation (rad) the scale / cross-axis
-    linearisation point's error makes over the interval, max |dm| x the angle turned, and the time offset's,
-    |d dt| x the interval's largest rate."""
+def calib_point_error_rad(builder: "GraphBuilder", intervals, c_solved: np.ndarray, c_hat) -> np.ndarray:
+    """Per interval k: the rotation (rad) the scale / cross-axis linearisation point's error makes over the
+    interval, max |dm| x the angle turned, and the time offset's, |d dt| x the interval's largest rate."""
+    c_solved = np.asarray(c_solved, dtype=float)
     out = np.zeros(len(intervals))
     for i, k in enumerate(intervals):
-        d = np.abs(np.asarray(c_solved[i], dtype=float) - np.asarray(c_hat[i], dtype=float))
+        d = np.abs(c_solved - np.asarray(c_hat[i], dtype=float))
         _, w, _ = builder._interval_gyro(int(k))
         rate = float(np.linalg.norm(w, axis=1).max()) if len(w) else 0.0
         out[i] = float(d[:9].max()) * builder.interval_turn_rad(int(k)) + float(d[gc.I_TIME_OFFSET]) * rate
@@ -468,10 +438,10 @@ def isam2_params(config: EstimatorConfig) -> gtsam.ISAM2Params:
     tmap.insert(("r", np.full(3, config.relin_threshold_rot_rad)))
     tmap.insert(("b", np.full(3, config.relin_threshold_bias_rad_s)))
     tmap.insert(("h", np.full(3, 1.0)))          # hard-iron state, nT
-    # calibration state: 1e-3 (0.1 % scale, 0.06 deg cross-axis; 1 ms time offset). The factors take C through
-    # the preintegrated model, linear in C about calib_hat, so only their Jacobians move with the point; never
-    # relinearising C (a 0.1 threshold) left a cross-axis term 3.3 sigma off on tests/test_gyro_calibration.py.
-    # The threshold does not set the cost (600 s orbit: the same 21,942 factor callbacks at 1e-1, 1e-2, 1e-3)
+    # calibration state: 1e-3 (0.1 % scale, 0.06 deg cross-axis; 1 ms time offset). The factors take C
+    # through the preintegrated first-order model about calib_hat whatever the linearisation point, so only
+    # their Jacobians' Jr / Jr^-1 terms move with it; C is in every interval factor, so each relinearisation
+    # of C relinearises them all (measured: 1e-4 made a 20-min orbit 27x slower than without the state)
     tmap.insert(("c", np.full(gc.CALIB_DIM, 1e-3)))
     params.setRelinearizeThreshold(tmap)
     params.relinearizeSkip = config.relinearize_skip

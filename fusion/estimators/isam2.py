@@ -15,11 +15,12 @@ import gtsam
 import numpy as np
 
 from factors import B, H, R
+from factors.gyro_calibration import C
 from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_key, calib_point_error_rad,
+from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_point_error_rad,
                                      calibration_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      initial_values, isam2_params, make_estimate, prior_graph)
 from fusion.estimators.problem import build_problem
@@ -72,9 +73,9 @@ class IncrementalGraph:
         self.R_cur = self.solver.calculateEstimateRot3(R(k))
         self.b_hat = np.asarray(self.solver.calculateEstimateVector(B(k)))
         if self.config.gyro_calibration:          # the next intervals preintegrated about the newest C
-            self.builder.calib_hat = np.asarray(self.solver.calculateEstimateVector(calib_key(max(k - 1, 0))))
+            self.builder.calib_hat = np.asarray(self.solver.calculateEstimateVector(C(0)))
             if self.config.innovation_gate:
-                self.builder.calib_cov = np.asarray(self.solver.marginalCovariance(calib_key(max(k - 1, 0))))
+                self.builder.calib_cov = np.asarray(self.solver.marginalCovariance(C(0)))
         P = self.solver.marginalCovariance(R(k))
         Pb = self.solver.marginalCovariance(B(k))
         t_end = time.perf_counter()
@@ -113,13 +114,10 @@ class IncrementalGraph:
         t = self.prob.t_s(k + 1)
         self.stamps[R(k + 1)] = t
         self.stamps[B(k + 1)] = t
-        ck = self.builder.new_calib_key(k)
-        if ck is not None:              # a new calibration key (graph.py: one per CALIB_SEGMENT_KF keyframes)
-            self.values.insert(ck, self.builder.calib_hat.copy())
         if self.config.hard_iron:
             self.stamps[H(0)] = t       # re-stamped so the fixed-lag smoother keeps the constant state
         if self.config.gyro_calibration:
-            self.stamps[calib_key(k)] = t   # likewise the current calibration key
+            self.stamps[C(0)] = t       # likewise the calibration state
         last = k + 1 == self.prob.n_keyframes - 1
         if (k + 1) % self.config.keyframes_per_update == 0 or last:
             self._flush(k + 1)
@@ -147,8 +145,9 @@ class IncrementalGraph:
             best = self.solver.calculateBestEstimate()     # full back-substitution (not the wildfire's)
             b_s = np.array([best.atVector(B(int(k))) for k in ks]).reshape(-1, 3)
             stale_b = bias_point_error_rad(p.kf_t_ns, ks, b_s, b_hat) > BIAS_POINT_TOL_RAD
-            if self.config.gyro_calibration:      # and those whose calibration point has moved on
-                c_s = np.array([best.atVector(calib_key(int(k))) for k in ks]).reshape(-1, len(self.builder.calib_hat))
+            if self.config.gyro_calibration:      # and those whose calibration point C(0) has moved on
+                c_s = np.asarray(best.atVector(C(0)))
+                self.builder.calib_hat = c_s
                 stale_b |= calib_point_error_rad(self.builder, ks, c_s, [self.built_calib[int(k)] for k in ks]) \
                     > CALIB_POINT_TOL_RAD
             stale = np.nonzero(stale_b)[0]
@@ -157,10 +156,9 @@ class IncrementalGraph:
             graph, remove, pending = gtsam.NonlinearFactorGraph(), [], []
             for i in stale:
                 k = int(ks[i])
-                if self.config.gyro_calibration:
-                    self.builder.calib_hat = c_s[i]
-                    self.built_calib[k] = c_s[i].copy()
                 g, _ = self.builder.rebuild_interval(k, b_s[i])
+                if self.config.gyro_calibration:
+                    self.built_calib[k] = self.builder.calib_hat.copy()
                 pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
                 graph.push_back(g)
                 remove += self.built[k][1]
@@ -212,7 +210,7 @@ def estimate_isam2(meas: Measurements, config: EstimatorConfig, progress: Progre
     if config.hard_iron:
         diag.update(hard_iron_diagnostics(best.atVector, isam.marginalCovariance))
     if config.gyro_calibration:
-        diag.update(calibration_diagnostics(best.atVector, isam.marginalCovariance, config, K))
+        diag.update(calibration_diagnostics(best.atVector, isam.marginalCovariance, config))
     if not config.smoothed_covariance:
         Ps, Pbs = filtered.cov_att_rad2, filtered.cov_bias_rad2_s2
     diag["wall_time_s"] = time.perf_counter() - t_start
