@@ -47,7 +47,7 @@ PROFILE_TIME_OFFSET_SIGMA_S = 0.02          # a profile's low-pass delay is remo
 # would remove that a bias cannot absorb (prior sigma x the rate's variation about its mean: a constant rate
 # times a scale error IS a bias) is at least this many times the gyro's white noise over a keyframe
 # (nd / sqrt(keyframe_dt)). Measured on the thesis orbit (a 4.7 deg/s tumble varying by 0.98 deg/s: ratio
-# ~1): the state gained nothing there even with 0.8 % scale errors injected (0.1321 vs 0.1333 deg RMS over
+# 2.9): the state gained nothing there even with 0.8 % scale errors injected (0.1321 vs 0.1333 deg RMS over
 # 1200 s) and cost accuracy over 300 s (0.056 -> 0.075 deg); 10 keeps such logs off with a margin
 AUTO_EXCITATION_RATIO = 10.0
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
