@@ -353,7 +353,8 @@ def _log(rng, omega_fn, duration_s=60.0, sensitivity=np.eye(3), mag_offset_s=0.0
     t0 = 1_780_272_000_000_000_000
     g_ns = t0 + np.round(t_s * 1e9).astype(np.int64)
     m_ns = t0 + np.round(t_m * 1e9).astype(np.int64)
-    truth = Truth(frame="ned", attitude_t_ns=t0 + np.round(tg * 1e9).astype(np.int64), q_ref_body_wxyz=Rotation.from_matrix(Rm).as_quat(scalar_first=True),
+    truth = Truth(frame="ned", attitude_t_ns=t0 + np.round(tg * 1e9).astype(np.int64),
+                  q_ref_body_wxyz=Rotation.from_matrix(Rm).as_quat(scalar_first=True),
                   bias_t_ns=g_ns[[0, -1]], gyro_bias_body_rad_s=np.tile(bias, (2, 1)))
     return Measurements(gyro_t_ns=g_ns, omega_body_rad_s=gyro, mag_t_ns=m_ns, b_body_T=b, accel_body_m_s2=accel,
                         site=Site(lat_deg=19.43, lon_deg=-99.13, alt_m=2240.0), truth=truth, source="test:tumble")
