@@ -41,6 +41,8 @@ class Run:
 
 def read_log(path, *, site=None, imu_topic=None, mag_topic=None, mag_calibration=None) -> Measurements:
     """A log as Measurements (``logs.reader.read_log``), with a magnetometer calibration file applied."""
+    from fusion import heap
+    heap.tune()                  # large arrays in their own mappings, given back when freed (fusion/heap.py)
     from logs.reader import read_log as _read
     meas = _read(path, imu_topic=imu_topic, mag_topic=mag_topic, site=site)
     if mag_calibration:
@@ -60,7 +62,9 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
     options = replace(options or RunOptions(), **option_fields)
     if output_rate_hz is not None and not (output_rate_hz > 0):
         raise ConfigError(f"output_rate_hz: expected a rate in Hz > 0, got {output_rate_hz!r}")
-    from fusion import timing
+    from fusion import heap, timing
+    heap.tune()
+    heap.trim()                  # what reading the log freed (fusion/heap.py)
     fn = get_estimator(estimator)
     with timing.phase("setup"):
         setup = resolve(meas, options)
@@ -72,6 +76,7 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
         # the alignment's zero-bias assumption checked against an attitude-free bias (fusion.second_start)
         from fusion.second_start import second_start
         est, config, _ = second_start(meas, config, est, fn, progress=progress)
+    heap.trim()                  # the solver's graph is gone: its pages back before the dense output
     est = with_heading_reference_sigma(est, config)
     with timing.phase("metrics"):
         s = summary(est, meas, config)

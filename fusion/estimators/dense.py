@@ -104,6 +104,45 @@ def _backward(gyro_t, omega, ep_t, ep_q, ep_b, out_q, out_e):
         out_e[j] = e
 
 
+DENSE_BLOCK_ROWS = 1 << 16      # 65,536 rows (11 min of 100 Hz gyro): ~15 MiB of the blend's temporaries
+
+
+def _blend_block(idx, gyro_t, omega, ep_t, ep_q, ep_b, P, Pb, q_f, e_f, q_b, e_b, nd2,
+                 q_out, b_out, cov_out, cov_b_out, omega_out) -> None:
+    """The output rows of the gyro samples ``idx`` written into the ``*_out`` views (module docstring):
+    the smoothers' forward-backward blend when ``q_b`` is given, else the filters' forward propagation."""
+    t = gyro_t[idx]
+    ef = e_f[idx]
+    R_f = frames.quat_wxyz_to_rotation(q_f[idx])
+    if q_b is not None:
+        eb = e_b[idx]
+        span = (ep_t[eb] - ep_t[ef]) * 1e-9
+        a = np.where(span > 0, (t - ep_t[ef]) * 1e-9 / np.where(span > 0, span, 1.0), 0.0)
+        R_b = frames.quat_wxyz_to_rotation(q_b[idx])
+        R = R_f * Rotation.from_rotvec(a[:, None] * (R_f.inv() * R_b).as_rotvec())
+        cov = ((1 - a)[:, None, None] * P[ef] + a[:, None, None] * P[eb]
+               + (a * (1 - a) * span * nd2)[:, None, None] * np.eye(3))
+        b = (1 - a)[:, None] * ep_b[ef] + a[:, None] * ep_b[np.maximum(eb - 1, 0)]
+        cov_b = (1 - a)[:, None, None] * Pb[ef] + a[:, None, None] * Pb[eb]
+    else:
+        dt = (t - ep_t[ef]) * 1e-9
+        sb2 = np.trace(Pb[ef], axis1=1, axis2=2) / 3.0
+        R = R_f
+        cov = P[ef] + (dt * nd2 + dt**2 * sb2)[:, None, None] * np.eye(3)
+        b = ep_b[ef].copy()
+        cov_b = Pb[ef].copy()
+    # at an epoch's own stamp the row IS the epoch's estimate (bit for bit, not a quaternion round trip)
+    at = t == ep_t[ef]
+    q = frames.rotation_to_quat_wxyz(R)
+    q[at] = ep_q[ef[at]]
+    cov[at], b[at], cov_b[at] = P[ef[at]], ep_b[ef[at]], Pb[ef[at]]
+    q_out[:] = q
+    b_out[:] = b
+    cov_out[:] = cov
+    cov_b_out[:] = cov_b
+    omega_out[:] = omega[idx] - b
+
+
 def dense_estimate(est: Estimate, meas: Measurements, config: EstimatorConfig, *, output_rate_hz: float | None = None
                    ) -> Estimate:
     """``est`` at every gyro sample inside its span (module docstring), thinned to ``output_rate_hz``."""
@@ -118,44 +157,36 @@ def dense_estimate(est: Estimate, meas: Measurements, config: EstimatorConfig, *
     e_f = np.full(n, -1, dtype=np.int64)
     _forward(gyro_t, omega, ep_t, ep_q, ep_b, q_f, e_f)
     keep = e_f >= 0
+    nd2 = config.gyro_noise_density_rad_s_sqrt_hz ** 2
     if output_rate_hz:
         step_ns = int(round(1e9 / output_rate_hz))
         slot = (gyro_t - gyro_t[0]) // step_ns
         first = np.r_[True, slot[1:] != slot[:-1]]
         keep &= first | np.isin(gyro_t, ep_t)          # the epochs themselves are always kept
-    t = gyro_t[keep]
-    ef = e_f[keep]
-    nd2 = config.gyro_noise_density_rad_s_sqrt_hz ** 2
-    R_f = frames.quat_wxyz_to_rotation(q_f[keep])
-    P = est.cov_att_rad2
-    if est.estimator in SMOOTHERS and len(ep_t) > 1:
+    rows = np.flatnonzero(keep)            # the output rows, as indices into the gyro samples
+    m = len(rows)
+    smoother = est.estimator in SMOOTHERS and len(ep_t) > 1
+    if smoother:
         q_b = np.full((n, 4), np.nan)
         e_b = np.full(n, -1, dtype=np.int64)
         _backward(gyro_t, omega, ep_t, ep_q, ep_b, q_b, e_b)
-        eb = e_b[keep]
-        span = (ep_t[eb] - ep_t[ef]) * 1e-9
-        a = np.where(span > 0, (t - ep_t[ef]) * 1e-9 / np.where(span > 0, span, 1.0), 0.0)
-        R_b = frames.quat_wxyz_to_rotation(q_b[keep])
-        R = R_f * Rotation.from_rotvec(a[:, None] * (R_f.inv() * R_b).as_rotvec())
-        cov = ((1 - a)[:, None, None] * P[ef] + a[:, None, None] * P[eb]
-               + (a * (1 - a) * span * nd2)[:, None, None] * np.eye(3))
-        b = (1 - a)[:, None] * ep_b[ef] + a[:, None] * ep_b[np.maximum(eb - 1, 0)]
-        cov_b = (1 - a)[:, None, None] * est.cov_bias_rad2_s2[ef] + a[:, None, None] * est.cov_bias_rad2_s2[eb]
-    else:
-        dt = (t - ep_t[ef]) * 1e-9
-        sb2 = np.trace(est.cov_bias_rad2_s2[ef], axis1=1, axis2=2) / 3.0
-        R = R_f
-        cov = P[ef] + (dt * nd2 + dt**2 * sb2)[:, None, None] * np.eye(3)
-        b = ep_b[ef].copy()
-        cov_b = est.cov_bias_rad2_s2[ef].copy()
-    # at an epoch's own stamp the row IS the epoch's estimate (bit for bit, not a quaternion round trip)
-    at = t == ep_t[ef]
-    q_out = frames.rotation_to_quat_wxyz(R)
-    q_out[at] = ep_q[ef[at]]
-    cov[at], b[at], cov_b[at] = P[ef[at]], ep_b[ef[at]], est.cov_bias_rad2_s2[ef[at]]
-    omega_k = omega[keep] - b
-    return dataclasses.replace(est, t_ns=t.astype(np.int64), q_ref_body_wxyz=q_out,
-                               gyro_bias_body_rad_s=b, cov_att_rad2=cov, cov_bias_rad2_s2=cov_b,
-                               omega_body_rad_s=omega_k, filtered=None,
+    # the output, filled block by block: the blend's temporaries (scipy Rotations, 3x3 products: ~10x the
+    # output's 232 bytes a row) live for one block, not the whole log (issue #17: the dense output's peak was
+    # ~190 MiB per hour of 100 Hz log above the output itself). Every operation is row by row, so the rows
+    # are the same bit for bit as when computed in one piece.
+    t_out = gyro_t[rows]
+    q_out = np.empty((m, 4))
+    b_out = np.empty((m, 3))
+    cov_out = np.empty((m, 3, 3))
+    cov_b_out = np.empty((m, 3, 3))
+    omega_out = np.empty((m, 3))
+    for lo in range(0, m, DENSE_BLOCK_ROWS):
+        sl = slice(lo, min(lo + DENSE_BLOCK_ROWS, m))
+        _blend_block(rows[sl], gyro_t, omega, ep_t, ep_q, ep_b, est.cov_att_rad2, est.cov_bias_rad2_s2,
+                     q_f, e_f, q_b if smoother else None, e_b if smoother else None, nd2,
+                     q_out[sl], b_out[sl], cov_out[sl], cov_b_out[sl], omega_out[sl])
+    return dataclasses.replace(est, t_ns=t_out.astype(np.int64, copy=False), q_ref_body_wxyz=q_out,
+                               gyro_bias_body_rad_s=b_out, cov_att_rad2=cov_out, cov_bias_rad2_s2=cov_b_out,
+                               omega_body_rad_s=omega_out, filtered=None,
                                diagnostics={"dense_from": est.estimator, "epochs": int(len(ep_t)),
-                                            "samples": int(len(t)), "output_rate_hz": output_rate_hz})
+                                            "samples": int(m), "output_rate_hz": output_rate_hz})
