@@ -4,9 +4,9 @@ the peak inside it, for one estimator on one log, in this process.
     .venv/bin/python benchmarks/mem_phases.py LOG [--estimator isam2] [--tracemalloc] [-- extra fusion run args]
 
 The phases are ``fusion run``'s own (``fusion.timing.phase``: read, setup, field, build, solve, estimate,
-mekf check, metrics, dense output, write, ...). At every phase boundary the kernel's peak (``VmHWM``) is
-folded into each open phase's peak and then reset (``/proc/self/clear_refs`` 5), so a phase's peak is the
-highest resident memory while it ran, GTSAM's C++ side included. ``--tracemalloc`` also reports the Python
+mekf check, metrics, dense output, write, ...). The resident memory (``VmRSS``) is
+sampled every 5 ms by a thread and at every phase boundary, so a phase's peak is the highest
+resident memory while it ran, GTSAM's C++ side included. ``--tracemalloc`` also reports the Python
 allocations (numpy arrays included, GTSAM's C++ heap not) held after each phase and their peak inside it;
 it slows the run down about 2x and its own bookkeeping adds to the RSS.
 
@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import os
 import sys
+import threading
 import tracemalloc
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -35,31 +36,47 @@ def vm_kib(field: str) -> int:
 
 
 class PhaseMemory:
-    """Per-phase resident memory (MiB): ``rows`` of (phase, depth, RSS before, peak inside, RSS after,
-    Python held after, Python peak inside)."""
+    """Per-phase resident memory (MiB): ``rows`` of dicts (phase, depth, RSS before, peak inside, RSS after,
+    Python held after, Python peak inside). The peak is sampled by a thread every ``SAMPLE_S`` (VmRSS), so the
+    process's own peak (``getrusage``, VmHWM) is left untouched; a spike shorter than a sample can be missed,
+    which the process peak printed under the table shows."""
+
+    SAMPLE_S = 0.005
 
     def __init__(self, python: bool):
         self.python = python
         self.open: list[dict] = []
         self.rows: list[dict] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+
+    def _sample(self) -> None:
+        while not self._stop.wait(self.SAMPLE_S):
+            rss = vm_kib("VmRSS") / 1024.0
+            for ph in list(self.open):
+                ph["peak"] = max(ph["peak"], rss)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
     def _boundary(self) -> None:
-        hwm = vm_kib("VmHWM") / 1024.0
+        rss = vm_kib("VmRSS") / 1024.0
         for ph in self.open:
-            ph["peak"] = max(ph["peak"], hwm)
+            ph["peak"] = max(ph["peak"], rss)
         if self.python:
             _, py_peak = tracemalloc.get_traced_memory()
             for ph in self.open:
                 ph["py_peak"] = max(ph["py_peak"], py_peak / MIB)
             tracemalloc.reset_peak()
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
 
     @contextlib.contextmanager
     def phase(self, name: str):
         self._boundary()
         ph = {"name": name, "depth": len(self.open), "before": vm_kib("VmRSS") / 1024.0, "peak": 0.0,
               "py_peak": 0.0}
+        ph["peak"] = ph["before"]
         self.open.append(ph)
         try:
             yield
@@ -92,6 +109,7 @@ def main(argv=None) -> int:
         rc = fusion_main(["run", args.log, "--estimator", args.estimator, "-o", out, *args.rest])
     finally:
         sys.stdout = saved
+        mem.stop()
         if os.path.exists(out):
             os.remove(out)
     print(f"mem_phases: fusion run {args.log} --estimator {args.estimator} (exit {rc}); RSS at start "
@@ -109,6 +127,7 @@ def main(argv=None) -> int:
         if args.tracemalloc:
             line += f" {r['py_after']:.0f} | {r['py_peak']:.0f} |"
         print(line)
+    print(f"\nprocess peak (VmHWM) {vm_kib('VmHWM') / 1024.0:.0f} MiB")
     return rc
 
 

@@ -1,0 +1,86 @@
+"""Memory of a run (issue #17): the dense output built in blocks, and freed arrays given back to the
+operating system (fusion/heap.py). Each tolerance says why."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusion import heap
+from fusion.estimators import dense, get_estimator
+from fusion.estimators.setup import RunOptions, resolve
+from fusion.simulate.scenarios import simulate
+
+FIELDS = ("t_ns", "q_ref_body_wxyz", "gyro_bias_body_rad_s", "cov_att_rad2", "cov_bias_rad2_s2", "omega_body_rad_s")
+
+
+@pytest.fixture(scope="module")
+def orbit_minute():
+    meas = simulate("orbit", duration_s=60.0, seed=3)
+    return meas, resolve(meas, RunOptions()).config
+
+
+@pytest.mark.parametrize("name", ["batch", "mekf"])      # the smoothers' blend and the filters' propagation
+@pytest.mark.parametrize("rate_hz", [None, 10.0])
+def test_dense_output_in_blocks_is_bit_identical_to_one_block(orbit_minute, monkeypatch, name, rate_hz):
+    # every operation of the blend is row by row, so cutting the rows into blocks (here 1,000 rows: 6 blocks
+    # and a remainder of the minute's 6,001 samples) must not change a single bit (exact equality, no tolerance)
+    meas, config = orbit_minute
+    est = get_estimator(name)(meas, config)
+    monkeypatch.setattr(dense, "DENSE_BLOCK_ROWS", 10**9)
+    whole = dense.dense_estimate(est, meas, config, output_rate_hz=rate_hz)
+    monkeypatch.setattr(dense, "DENSE_BLOCK_ROWS", 1000 if rate_hz is None else 97)
+    blocks = dense.dense_estimate(est, meas, config, output_rate_hz=rate_hz)
+    assert len(whole.t_ns) > 5 * (1000 if rate_hz is None else 97)     # several blocks really ran
+    for f in FIELDS:
+        a, b = getattr(whole, f), getattr(blocks, f)
+        assert a.dtype == b.dtype and a.shape == b.shape, f
+        np.testing.assert_array_equal(a, b, err_msg=f)
+    assert blocks.diagnostics == whole.diagnostics
+
+
+SCENARIO = """
+import sys, numpy as np
+from fusion import heap
+def rss():
+    with open("/proc/self/status") as fh:
+        return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS:")) / 1024.0
+use = sys.argv[1] == "1"
+big = np.ones(2 << 20)          # a 16 MiB array freed: glibc raises its mmap threshold to 16 MiB (and trim's to 32)
+del big
+if use:
+    heap.tune()
+before = rss()
+arrays = [np.ones(1 << 18) for _ in range(40)]     # 2 MiB each, every page written: now from the heap
+grown = rss()
+del arrays
+if use:
+    heap.trim()
+print(before, grown, rss())
+"""
+
+
+def _scenario(use_heap: bool) -> tuple[float, float, float]:
+    out = subprocess.run([sys.executable, "-c", SCENARIO, "1" if use_heap else "0"], capture_output=True, text=True,
+                         check=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    before, grown, after = (float(x) for x in out.stdout.split())
+    return before, grown, after
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc and /proc/self/status: Linux only")
+def test_freed_arrays_leave_the_resident_memory():
+    # what a log's decoding does: a large temporary freed, then many arrays of a few MiB, freed again. Left to
+    # glibc's dynamic thresholds, the freed arrays stay resident up to the raised trim threshold (measured
+    # 16 MiB of the 80: more than 10 MiB shows the scenario is the real one); with fusion.heap (threshold
+    # fixed at 1 MiB, then trimmed) each array had its own mapping and the resident memory is back within
+    # 4 MiB of where it started (measured 0: the margin is the interpreter's own small allocations)
+    if not heap.tune():
+        pytest.skip("the C library is not glibc: fusion.heap leaves the allocator alone")
+    b0, g0, a0 = _scenario(False)
+    b1, g1, a1 = _scenario(True)
+    assert g0 - b0 > 70.0 and g1 - b1 > 70.0              # the 80 MiB really became resident both times
+    assert a0 - b0 > 10.0, (b0, g0, a0)
+    assert a1 - b1 < 4.0, (b1, g1, a1)
