@@ -1,6 +1,8 @@
 """Batch Levenberg-Marquardt over the whole log (the smoothed optimum) with marginals.
 
-The initial values are the gyro dead-reckoning from the alignment; the graph is then re-built about the
+The initial values are the gyro dead-reckoning from the alignment, replaced by the MEKF's attitude and bias
+from the filter's converge time on (``initial_guide``: over hours the dead-reckoning drifts too far for
+Levenberg-Marquardt to find the optimum); the graph is then re-built about the
 solved gyro bias and solved again until that bias point settles (fusion/estimators/bias_point.py).
 Long graphs recurse deeply in GTSAM's elimination: two orbits at 10 Hz keyframes segfaulted with the default 8 MB stack
 (GTSAM_NOTES), so the solve runs in a thread created with a 512 MB stack.
@@ -15,7 +17,7 @@ import numpy as np
 
 from factors import B, R
 from fusion import timing
-from fusion.errors import EstimationError
+from fusion.errors import EstimationError, FusionError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
@@ -50,11 +52,29 @@ def run_with_big_stack(fn):
     return out["value"]
 
 
+def guide_at_keyframes(prob, guide: Estimate | None):
+    """The guide's (a filter's) attitude matrices and bias at each keyframe from its converge time on (its
+    epoch at or before the keyframe), as (first keyframe guided, R (K, 3, 3), b (K, 3)); None without a
+    converged guide."""
+    if guide is None or len(guide.t_ns) == 0 or guide.diagnostics.get("converge_time_s") is None:
+        return None
+    t_conv = int(guide.t_ns[0]) + int(round(float(guide.diagnostics["converge_time_s"]) * 1e9))
+    j = np.searchsorted(guide.t_ns, prob.kf_t_ns, side="right") - 1
+    ok = (j >= 0) & (prob.kf_t_ns >= t_conv)
+    if not ok.any():
+        return None
+    j = np.maximum(j, 0)
+    from fusion import frames
+    R = frames.quat_wxyz_to_rotation(guide.q_ref_body_wxyz[j]).as_matrix()
+    return int(np.argmax(ok)), R, np.asarray(guide.gyro_bias_body_rad_s, dtype=float)[j]
+
+
 def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, init: gtsam.Values | None,
-                progress: ProgressFn = None):
+                progress: ProgressFn = None, guide=None):
     """The whole-log graph, every interval preintegrated (and its magnetometer samples moved into the
     keyframe's frame) about ``bias_hat[k]`` (None: zero), and initial values (``init``, else the gyro
-    dead-reckoning from the alignment)."""
+    dead-reckoning from the alignment, replaced by ``guide`` (``guide_at_keyframes``) where it has
+    converged)."""
     builder = GraphBuilder(prob, config)
     graph = prior_graph(prob, builder, al)
     values = initial_values(al, config) if init is None else gtsam.Values(init)
@@ -68,11 +88,31 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
         if init is None:
             reset = builder.reset_rotation(k)
             Rk = reset if reset is not None else Rk.compose(dR)
-            values.insert(R(k + 1), Rk)
-            values.insert(B(k + 1), np.zeros(3) if bias_hat is None else bias_hat[k + 1])
+            if guide is not None and k + 1 >= guide[0] and reset is None:
+                values.insert(R(k + 1), gtsam.Rot3(guide[1][k + 1]))
+                values.insert(B(k + 1), guide[2][k + 1])
+            else:
+                values.insert(R(k + 1), Rk)
+                values.insert(B(k + 1), np.zeros(3) if bias_hat is None else bias_hat[k + 1])
         if progress is not None and k % 200 == 0:
             progress(k + 1, 2 * K)
     return graph, values
+
+
+def initial_guide(prob, meas: Measurements, config: EstimatorConfig):
+    """The MEKF (fusion.estimators.mekf) on the same problem, at each keyframe (``guide_at_keyframes``), as
+    the first pass's initial values: the gyro dead-reckoning alone drifts with the uncorrected turn-on bias
+    (~85 deg/h on the simulated orbit), and over six hours Levenberg-Marquardt started from it stopped in a
+    wrong minimum (37.7 deg RMS, where iSAM2 is 0.08 deg). The filter costs ~0.1-0.8 s per hour of log.
+    None (the dead-reckoning alone) where the filter does not apply or does not converge."""
+    if config.mag_model != "field" or config.hard_iron:
+        return None
+    from fusion.estimators.mekf import run_mekf
+    try:
+        est = run_mekf(prob, meas, config)
+    except FusionError:
+        return None
+    return guide_at_keyframes(prob, est)
 
 
 def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None) -> Estimate:
@@ -81,13 +121,17 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
     al = align(prob, meas, config)
     K = prob.n_keyframes
     counts0 = dict(prob.counts)      # the builder counts what it adds: every pass starts from the same counts
+    t_guide = time.perf_counter()
+    guide = initial_guide(prob, meas, config)
+    prob.counts = dict(counts0)
+    t_guide = time.perf_counter() - t_guide
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(50)
     params.setRelativeErrorTol(1e-9)
     params.setAbsoluteErrorTol(1e-9)
     params.setLinearSolverType("MULTIFRONTAL_QR")
 
-    seconds = {"build": 0.0, "solve": 0.0}   # the solve thread's phase times, added to the profile below
+    seconds = {"build": t_guide, "solve": 0.0}   # the solve thread's phase times, added to the profile below
 
     def solve():
         # every interval re-built about the solved bias until that point stops moving (bias_point.py;
@@ -96,10 +140,15 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
         if config.align_bias_rad_s is not None:
             # a second start (fusion.second_start): the first pass dead-reckons with the attitude-free bias
             bias_hat = np.tile(np.asarray(config.align_bias_rad_s, dtype=float), (K, 1))
+        graph = values = opt = None
         for passes in range(1, MAX_BIAS_PASSES + 1):
             prob.counts = dict(counts0)
+            # the previous pass's graph, initial values and optimizer freed before the next graph is built
+            # (issue #17: else two whole-log graphs are alive at once, the peak of a multi-hour batch)
+            graph = values = opt = None
             t0 = time.perf_counter()
-            graph, values = build_graph(prob, config, al, bias_hat, init, progress if passes == 1 else None)
+            graph, values = build_graph(prob, config, al, bias_hat, init, progress if passes == 1 else None,
+                                        guide=guide)
             t1 = time.perf_counter()
             opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
             result = opt.optimize()
@@ -113,6 +162,7 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             if not np.any(off > BIAS_POINT_TOL_RAD):
                 break
         t2 = time.perf_counter()
+        values = opt = None           # the optimizer's copy of the values and its linear system, before the marginals
         marg = gtsam.Marginals(graph, result)
         Rs, bs, Ps, Pbs = [], [], [], []
         for k in range(K):
