@@ -9,6 +9,7 @@ Long graphs recurse deeply in GTSAM's elimination: two orbits at 10 Hz keyframes
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -27,6 +28,9 @@ from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 
 SOLVER_STACK_BYTES = 512 * 1024 * 1024
+GUIDE_AFTER_RAD = math.radians(10.0)   # the filter's attitude replaces the dead-reckoning once they differ by more
+                                       # (well inside Levenberg-Marquardt's basin; a log the dead-reckoning holds
+                                       # that well starts exactly as before)
 
 
 def run_with_big_stack(fn):
@@ -73,8 +77,8 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
                 progress: ProgressFn = None, guide=None):
     """The whole-log graph, every interval preintegrated (and its magnetometer samples moved into the
     keyframe's frame) about ``bias_hat[k]`` (None: zero), and initial values (``init``, else the gyro
-    dead-reckoning from the alignment, replaced by ``guide`` (``guide_at_keyframes``) where it has
-    converged)."""
+    dead-reckoning from the alignment, replaced by ``guide`` (``guide_at_keyframes``) from the first keyframe
+    where the guide has converged and the dead-reckoning is more than ``GUIDE_AFTER_RAD`` from it)."""
     builder = GraphBuilder(prob, config)
     graph = prior_graph(prob, builder, al)
     values = initial_values(al, config) if init is None else gtsam.Values(init)
@@ -82,13 +86,17 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
         values.update(B(0), np.asarray(bias_hat[0], dtype=float))
     Rk = gtsam.Rot3(al.R_ref_body0)
     K = prob.n_keyframes
+    guided = False
     for k in range(K - 1):
         g, dR = builder.interval(k, np.zeros(3) if bias_hat is None else bias_hat[k])
         graph.push_back(g)
         if init is None:
             reset = builder.reset_rotation(k)
             Rk = reset if reset is not None else Rk.compose(dR)
-            if guide is not None and k + 1 >= guide[0] and reset is None:
+            if (guide is not None and not guided and k + 1 >= guide[0] and reset is None
+                    and np.linalg.norm(Rk.localCoordinates(gtsam.Rot3(guide[1][k + 1]))) > GUIDE_AFTER_RAD):
+                guided = True                  # the dead-reckoning has drifted from the filter: from here on
+            if guided and reset is None:
                 values.insert(R(k + 1), gtsam.Rot3(guide[1][k + 1]))
                 values.insert(B(k + 1), guide[2][k + 1])
             else:
