@@ -2,6 +2,7 @@
 operating system (fusion/heap.py). Each tolerance says why."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -84,3 +85,48 @@ def test_freed_arrays_leave_the_resident_memory():
     assert g0 - b0 > 70.0 and g1 - b1 > 70.0              # the 80 MiB really became resident both times
     assert a0 - b0 > 10.0, (b0, g0, a0)
     assert a1 - b1 < 4.0, (b1, g1, a1)
+
+
+def test_batch_guide_takes_the_filter_at_or_before_each_keyframe_after_convergence():
+    # a fake filter at 10 Hz converged at 2.5 s: keyframes at 0..5 s get its epoch at or before them, and the
+    # first keyframe guided is the first at or after the converge time (3 s)
+    from types import SimpleNamespace
+
+    from fusion.estimators.batch import guide_at_keyframes
+    from fusion.types import Estimate
+    t = np.arange(51, dtype=np.int64) * 100_000_000
+    ang = np.radians(np.arange(51, dtype=float))          # a turn about z, 1 deg per epoch
+    q = np.stack([np.cos(ang / 2), 0 * ang, 0 * ang, np.sin(ang / 2)], axis=1)
+    b = np.tile([1e-3, 0.0, 0.0], (51, 1))
+    guide = Estimate(estimator="mekf", frame="eci", t_ns=t, q_ref_body_wxyz=q, gyro_bias_body_rad_s=b,
+                     cov_att_rad2=np.tile(np.eye(3), (51, 1, 1)), cov_bias_rad2_s2=np.tile(np.eye(3), (51, 1, 1)),
+                     omega_body_rad_s=np.zeros((51, 3)), diagnostics={"converge_time_s": 2.5})
+    prob = SimpleNamespace(kf_t_ns=np.arange(6, dtype=np.int64) * 1_000_000_000 + 50_000_000)   # 0.05 s after
+    first, R, bias = guide_at_keyframes(prob, guide)
+    assert first == 3
+    yaw = np.degrees(np.arctan2(R[:, 1, 0], R[:, 0, 0]))
+    np.testing.assert_allclose(yaw, [0, 10, 20, 30, 40, 50], atol=1e-9)     # epoch k*10, not the one after
+    np.testing.assert_array_equal(bias, np.tile([1e-3, 0.0, 0.0], (6, 1)))
+    assert guide_at_keyframes(prob, dataclasses.replace(guide, diagnostics={"converge_time_s": None})) is None
+
+
+def test_batch_optimum_does_not_depend_on_the_filter_start(monkeypatch):
+    # ten orbit minutes with the MPU6050's turn-on bias: the dead-reckoning drifts past the 10 deg switch,
+    # so the filter's start is really used when the switch is 0 and never when it is infinite. The optimum
+    # is the same either way: 1e-6 deg (Levenberg-Marquardt's relative tolerance 1e-9 on an error of ~1e4,
+    # far below the 0.05 deg estimate error) and 1e-3 deg/h of bias
+    from scipy.spatial.transform import Rotation
+
+    from fusion.estimators import batch
+    from fusion.estimators.problem import build_problem
+    meas = simulate("orbit", duration_s=600.0, seed=5)
+    config = resolve(meas, RunOptions()).config
+    assert batch.initial_guide(build_problem(meas, config), meas, config) is not None   # the filter converged
+    monkeypatch.setattr(batch, "GUIDE_AFTER_RAD", 0.0)
+    guided = batch.estimate_batch(meas, config)
+    monkeypatch.setattr(batch, "GUIDE_AFTER_RAD", float("inf"))
+    dead = batch.estimate_batch(meas, config)
+    d = (Rotation.from_quat(guided.q_ref_body_wxyz[:, [1, 2, 3, 0]]).inv()
+         * Rotation.from_quat(dead.q_ref_body_wxyz[:, [1, 2, 3, 0]])).magnitude()
+    assert np.degrees(d.max()) < 1e-6
+    assert np.degrees(np.abs(guided.gyro_bias_body_rad_s - dead.gyro_bias_body_rad_s).max()) * 3600 < 1e-3
