@@ -75,7 +75,7 @@ def _scenario(use_heap: bool) -> tuple[float, float, float]:
 def test_freed_arrays_leave_the_resident_memory():
     # what a log's decoding does: a large temporary freed, then many arrays of a few MiB, freed again. Left to
     # glibc's dynamic thresholds, the freed arrays stay resident up to the raised trim threshold (measured
-    # 16 MiB of the 80: more than 10 MiB shows the scenario is the real one); with fusion.heap (threshold
+    # 16 MiB of the 80 standalone: more than 10 MiB shows the scenario is the real one, else it skips); with fusion.heap (threshold
     # fixed at 1 MiB, then trimmed) each array had its own mapping and the resident memory is back within
     # 4 MiB of where it started (measured 0: the margin is the interpreter's own small allocations)
     if not heap.tune():
@@ -83,7 +83,10 @@ def test_freed_arrays_leave_the_resident_memory():
     b0, g0, a0 = _scenario(False)
     b1, g1, a1 = _scenario(True)
     assert g0 - b0 > 70.0 and g1 - b1 > 70.0              # the 80 MiB really became resident both times
-    assert a0 - b0 > 10.0, (b0, g0, a0)
+    if a0 - b0 <= 10.0:
+        # seen once inside the whole suite (0 MiB retained without fusion.heap): then the scenario cannot
+        # tell the two apart, and passing would prove nothing
+        pytest.skip(f"glibc gave the arrays back without fusion.heap here ({a0 - b0:.1f} MiB retained)")
     assert a1 - b1 < 4.0, (b1, g1, a1)
 
 
