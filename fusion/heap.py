@@ -4,9 +4,10 @@ counting in its resident memory.
 glibc's malloc serves a block from its heap, not from its own ``mmap``, once a block that large has been
 freed (the "dynamic mmap threshold" rises to the largest freed mapping, up to 32 MiB): after the log's
 decoding frees its temporaries, every later array of a few MiB lands in the heap, and the heap is rarely
-given back because something small stays allocated at its top. Measured on the one-hour simulated orbit
-(``benchmarks/mem_phases.py``): the RSS held after ``read`` fell from +147 MiB to +44 MiB with a fixed
-threshold, and from +922 to +253 MiB on the six-hour log.
+given back because something small stays allocated at its top. Measured on the simulated orbit
+(``benchmarks/mem_phases.py``, ``fusion.api`` calling both): the resident memory left by reading the log
+when the estimator starts fell from +147 to +20 MiB on the one-hour log and from +922 to +107 MiB on the
+six-hour one.
 
 ``tune()`` fixes the threshold (arrays of ``MMAP_THRESHOLD_BYTES`` and more get their own mapping,
 returned whole when freed); ``trim()`` gives back the free pages at the heap's top. Both are no-ops where
