@@ -1,0 +1,135 @@
+"""Memory of a run (issue #17): the dense output built in blocks, and freed arrays given back to the
+operating system (fusion/heap.py). Each tolerance says why."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusion import heap
+from fusion.estimators import dense, get_estimator
+from fusion.estimators.setup import RunOptions, resolve
+from fusion.simulate.scenarios import simulate
+
+FIELDS = ("t_ns", "q_ref_body_wxyz", "gyro_bias_body_rad_s", "cov_att_rad2", "cov_bias_rad2_s2", "omega_body_rad_s")
+
+
+@pytest.fixture(scope="module")
+def orbit_minute():
+    meas = simulate("orbit", duration_s=60.0, seed=3)
+    return meas, resolve(meas, RunOptions()).config
+
+
+@pytest.mark.parametrize("name", ["batch", "mekf"])      # the smoothers' blend and the filters' propagation
+@pytest.mark.parametrize("rate_hz", [None, 10.0])
+def test_dense_output_in_blocks_is_bit_identical_to_one_block(orbit_minute, monkeypatch, name, rate_hz):
+    # every operation of the blend is row by row, so cutting the rows into blocks (here 1,000 rows: 6 blocks
+    # and a remainder of the minute's 6,001 samples) must not change a single bit (exact equality, no tolerance)
+    meas, config = orbit_minute
+    est = get_estimator(name)(meas, config)
+    monkeypatch.setattr(dense, "DENSE_BLOCK_ROWS", 10**9)
+    whole = dense.dense_estimate(est, meas, config, output_rate_hz=rate_hz)
+    monkeypatch.setattr(dense, "DENSE_BLOCK_ROWS", 1000 if rate_hz is None else 97)
+    blocks = dense.dense_estimate(est, meas, config, output_rate_hz=rate_hz)
+    assert len(whole.t_ns) > 5 * (1000 if rate_hz is None else 97)     # several blocks really ran
+    for f in FIELDS:
+        a, b = getattr(whole, f), getattr(blocks, f)
+        assert a.dtype == b.dtype and a.shape == b.shape, f
+        np.testing.assert_array_equal(a, b, err_msg=f)
+    assert blocks.diagnostics == whole.diagnostics
+
+
+SCENARIO = """
+import sys, numpy as np
+from fusion import heap
+def rss():
+    with open("/proc/self/status") as fh:
+        return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS:")) / 1024.0
+use = sys.argv[1] == "1"
+big = np.ones(2 << 20)          # a 16 MiB array freed: glibc raises its mmap threshold to 16 MiB (and trim's to 32)
+del big
+if use:
+    heap.tune()
+before = rss()
+arrays = [np.ones(1 << 18) for _ in range(40)]     # 2 MiB each, every page written: now from the heap
+grown = rss()
+del arrays
+if use:
+    heap.trim()
+print(before, grown, rss())
+"""
+
+
+def _scenario(use_heap: bool) -> tuple[float, float, float]:
+    out = subprocess.run([sys.executable, "-c", SCENARIO, "1" if use_heap else "0"], capture_output=True, text=True,
+                         check=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    before, grown, after = (float(x) for x in out.stdout.split())
+    return before, grown, after
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc and /proc/self/status: Linux only")
+def test_freed_arrays_leave_the_resident_memory():
+    # what a log's decoding does: a large temporary freed, then many arrays of a few MiB, freed again. Left to
+    # glibc's dynamic thresholds, the freed arrays stay resident up to the raised trim threshold (measured
+    # 16 MiB of the 80 standalone: more than 10 MiB shows the scenario is the real one, else it skips); with fusion.heap (threshold
+    # fixed at 1 MiB, then trimmed) each array had its own mapping and the resident memory is back within
+    # 4 MiB of where it started (measured 0: the margin is the interpreter's own small allocations)
+    if not heap.tune():
+        pytest.skip("the C library is not glibc: fusion.heap leaves the allocator alone")
+    b0, g0, a0 = _scenario(False)
+    b1, g1, a1 = _scenario(True)
+    assert g0 - b0 > 70.0 and g1 - b1 > 70.0              # the 80 MiB really became resident both times
+    if a0 - b0 <= 10.0:
+        # seen once inside the whole suite (0 MiB retained without fusion.heap): then the scenario cannot
+        # tell the two apart, and passing would prove nothing
+        pytest.skip(f"glibc gave the arrays back without fusion.heap here ({a0 - b0:.1f} MiB retained)")
+    assert a1 - b1 < 4.0, (b1, g1, a1)
+
+
+def test_batch_guide_takes_the_filter_at_or_before_each_keyframe_after_convergence():
+    # a fake filter at 10 Hz converged at 2.5 s: keyframes at 0..5 s get its epoch at or before them, and the
+    # first keyframe guided is the first at or after the converge time (3 s)
+    from types import SimpleNamespace
+
+    from fusion.estimators.batch import guide_at_keyframes
+    from fusion.types import Estimate
+    t = np.arange(51, dtype=np.int64) * 100_000_000
+    ang = np.radians(np.arange(51, dtype=float))          # a turn about z, 1 deg per epoch
+    q = np.stack([np.cos(ang / 2), 0 * ang, 0 * ang, np.sin(ang / 2)], axis=1)
+    b = np.tile([1e-3, 0.0, 0.0], (51, 1))
+    guide = Estimate(estimator="mekf", frame="eci", t_ns=t, q_ref_body_wxyz=q, gyro_bias_body_rad_s=b,
+                     cov_att_rad2=np.tile(np.eye(3), (51, 1, 1)), cov_bias_rad2_s2=np.tile(np.eye(3), (51, 1, 1)),
+                     omega_body_rad_s=np.zeros((51, 3)), diagnostics={"converge_time_s": 2.5})
+    prob = SimpleNamespace(kf_t_ns=np.arange(6, dtype=np.int64) * 1_000_000_000 + 50_000_000)   # 0.05 s after
+    first, R, bias = guide_at_keyframes(prob, guide)
+    assert first == 3
+    yaw = np.degrees(np.arctan2(R[:, 1, 0], R[:, 0, 0]))
+    np.testing.assert_allclose(yaw, [0, 10, 20, 30, 40, 50], atol=1e-9)     # epoch k*10, not the one after
+    np.testing.assert_array_equal(bias, np.tile([1e-3, 0.0, 0.0], (6, 1)))
+    assert guide_at_keyframes(prob, dataclasses.replace(guide, diagnostics={"converge_time_s": None})) is None
+
+
+def test_batch_optimum_does_not_depend_on_the_filter_start(monkeypatch):
+    # ten orbit minutes with the MPU6050's turn-on bias: the dead-reckoning drifts past the 10 deg switch,
+    # so the filter's start is really used when the switch is 0 and never when it is infinite. The optimum
+    # is the same either way: 1e-6 deg (Levenberg-Marquardt's relative tolerance 1e-9 on an error of ~1e4,
+    # far below the 0.05 deg estimate error) and 1e-3 deg/h of bias
+    from scipy.spatial.transform import Rotation
+
+    from fusion.estimators import batch
+    from fusion.estimators.problem import build_problem
+    meas = simulate("orbit", duration_s=600.0, seed=5)
+    config = resolve(meas, RunOptions()).config
+    assert batch.initial_guide(build_problem(meas, config), meas, config) is not None   # the filter converged
+    monkeypatch.setattr(batch, "GUIDE_AFTER_RAD", 0.0)
+    guided = batch.estimate_batch(meas, config)
+    monkeypatch.setattr(batch, "GUIDE_AFTER_RAD", float("inf"))
+    dead = batch.estimate_batch(meas, config)
+    d = (Rotation.from_quat(guided.q_ref_body_wxyz[:, [1, 2, 3, 0]]).inv()
+         * Rotation.from_quat(dead.q_ref_body_wxyz[:, [1, 2, 3, 0]])).magnitude()
+    assert np.degrees(d.max()) < 1e-6
+    assert np.degrees(np.abs(guided.gyro_bias_body_rad_s - dead.gyro_bias_body_rad_s).max()) * 3600 < 1e-3
