@@ -384,10 +384,9 @@ def _components(est):
 @pytest.mark.parametrize("estimator", ["batch", "isam2"])
 def test_graph_recovers_injected_scale_and_cross_axis(estimator):
     meas = _log(np.random.default_rng(11), _tumbling, sensitivity=np.eye(3) + E_INJECT)
-    # iSAM2 without its innovation gate: on this 1 rad/s tumble the gate rejects 60 % of the samples even of a
-    # perfect gyro with the calibration state off (720 of 1200; a gate issue of its own, not the state's), and
-    # the rejected set differs from the batch's, which has no gate
-    cfg = _config(True).replace(innovation_gate=estimator == "batch")
+    # the innovation gate on (batch has none): with the alignment carried by the gyro it keeps a tumbling
+    # sensor's samples (tests/test_alignment_motion.py)
+    cfg = _config(True)
     est = get_estimator(estimator)(meas, cfg)
     comps = _components(est)
     # the state is the correction (I + M) = sensitivity^-1 = I - E + E^2 - ...: first order -E, the E^2 terms

@@ -52,6 +52,22 @@ def align_specific_force(gyro_t_ns, omega, accel, i0: int, i1: int) -> np.ndarra
         return np.nanmean(np.einsum("nij,nj->ni", dR, accel[i0:i1]), axis=0)
 
 
+def carried_mag_mean(prob: Problem, i0: int, m0: int, n0: int, cfg: EstimatorConfig) -> np.ndarray:
+    """The mean of magnetometer samples [m0, m0 + n0), each carried into gyro sample i0's body frame by the
+    gyro (bias unknown: zero, or fusion.second_start's attitude-free estimate); samples outside the gyro's
+    span are held at its ends."""
+    carry_bias = np.zeros(3) if cfg.align_bias_rad_s is None else np.asarray(cfg.align_bias_rad_s, dtype=float)
+    t_m = prob.mag_t_ns[m0:m0 + n0]
+    i_end = int(np.searchsorted(prob.gyro_t_ns, t_m[-1], side="right"))
+    i_end = min(max(i_end, i0 + 2), len(prob.gyro_t_ns) - 1)
+    if i_end <= i0:
+        return prob.b_body_T[m0:m0 + n0].mean(axis=0)
+    t_q = np.clip(t_m, prob.gyro_t_ns[i0], prob.gyro_t_ns[i_end])
+    dR = rotations.partial_rotations(prob.omega[i0:i_end], prob.gyro_t_ns[i0:i_end], int(prob.gyro_t_ns[i_end]),
+                                     t_q, carry_bias)
+    return np.einsum("nij,nj->ni", dR, prob.b_body_T[m0:m0 + n0]).mean(axis=0)
+
+
 def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, start_kf: int = 0) -> Alignment:
     """Initial attitude without truth (at keyframe ``start_kf``: 0, or the first after a gyro gap).
 
@@ -74,8 +90,11 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
         g = np.linalg.norm(acc)
         if np.isfinite(g) and abs(g - 9.8) < 0.5:
             up_ref = frames.R_ned_ref(cfg.frame).T @ np.array([0.0, 0.0, -1.0])
+            # the magnetometer samples carried into keyframe start_kf's body frame by the gyro, as the
+            # accelerometer's are: a plain mean of samples spread over 0.5-1 s of a 1 rad/s turn put TRIAD
+            # 23 deg off (then the innovation gate rejected the samples that would have corrected it)
             Rb = attitude.triad(up_ref, acc, prob.b_ref_T[m0:m0 + n0].mean(axis=0),
-                              prob.b_body_T[m0:m0 + n0].mean(axis=0))
+                                carried_mag_mean(prob, i0, m0, n0, cfg))
             s = math.radians(2.0)   # an accelerometer tilt is good to ~1 deg at rest; heading from the compass
             return Alignment(Rb, np.eye(3) * s**2 * 4, "triad-gravity-mag", 0.0, 0.0, None)
     # the window must not reach across the next gyro gap
