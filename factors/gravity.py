@@ -80,6 +80,7 @@ ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: t
 SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
 REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
 SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
+SPEED_CORRELATION_S = 10.0          # a walker's velocity holds its direction between turns (~10 s indoors)
 
 
 def predict_up_body(R_ref_body: gtsam.Rot3, up_ref_unit: np.ndarray) -> np.ndarray:
@@ -140,3 +141,35 @@ def velocity_prior_factor(key_v: int, sigma_m_s: float, huber_k: float = SPEED_H
     if huber_k > 0:
         model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
     return gtsam.PriorFactorVector(key_v, np.zeros(3), model)
+
+
+def velocity_markov_factor(key_v0: int, key_v1: int, T_s: float, sigma_m_s: float = SPEED_SIGMA_M_S,
+                           tau_s: float = SPEED_CORRELATION_S,
+                           huber_k: float = SPEED_HUBER_K) -> gtsam.CustomFactor:
+    """A carried sensor's velocity as a first-order Gauss-Markov process (stationary sigma ``sigma_m_s`` per
+    axis, correlation time ``tau_s``): v1 = phi v0 + w, phi = exp(-T / tau), w ~ N(0, sigma^2 (1 - phi^2) I).
+
+    A walker's velocity is not independent from keyframe to keyframe: it keeps its direction between
+    turns. Independent per-keyframe bounds would each tell the smoother again that the velocity is near
+    zero, and a tilt error (a velocity ramp of g * tilt per second) would be ruled out by N such
+    measurements as if they were independent: the covariance of the tilt came out ~3.5x too small
+    (NEES 7.4 per 2 dof on the simulated walk). The process carries the bound once per correlation time.
+
+    A ``CustomFactor`` (2 keys, linear): GTSAM's BetweenFactorVector is v1 - v0, phi = 1 only."""
+    if not (T_s > 0.0 and sigma_m_s > 0.0 and tau_s > 0.0):
+        raise ValueError(f"velocity process: expected T > 0 s, sigma > 0 m/s and tau > 0 s, got {T_s!r}, "
+                         f"{sigma_m_s!r}, {tau_s!r}")
+    phi = math.exp(-T_s / tau_s)
+    model = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_m_s) * math.sqrt(1.0 - phi * phi))
+    if huber_k > 0:
+        model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
+    H0 = np.asfortranarray(-phi * np.eye(3))
+    H1 = np.asfortranarray(np.eye(3))
+
+    def error(this, values, H):
+        if H is not None:
+            H[0] = H0
+            H[1] = H1
+        return values.atVector(key_v1) - phi * values.atVector(key_v0)
+
+    return gtsam.CustomFactor(model, gtsam.KeyVector([key_v0, key_v1]), error)

@@ -143,6 +143,13 @@ class GraphBuilder:
             graph.add(gravity.velocity_prior_factor(V(j), gravity.REST_SPEED_SIGMA_M_S if at_rest
                                                     else gravity.SPEED_SIGMA_M_S))
 
+    def add_velocity_process(self, graph, j: int, T_s: float, at_rest: bool = False) -> None:
+        """V(j-1) -> V(j) as a carried sensor's Gauss-Markov velocity (factors/gravity.py: the bound once per
+        correlation time, not once per keyframe), and standing still when the window is at rest."""
+        graph.add(gravity.velocity_markov_factor(V(j - 1), V(j), T_s))
+        if at_rest:
+            graph.add(gravity.velocity_prior_factor(V(j), gravity.REST_SPEED_SIGMA_M_S))
+
     def add_gravity_factor(self, graph, j: int, bias_hat, t, w) -> None:
         """The interval's mean specific force, in keyframe j's body frame, as the measurement of the velocity
         change V(j-1) -> V(j) through R(j) (factors/gravity.py), and V(j)'s prior (still when the window
@@ -151,17 +158,17 @@ class GraphBuilder:
         p = self.prob
         i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
         f, rate, n, spread = gravity_windows.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        T = (int(p.kf_t_ns[j]) - int(p.kf_t_ns[j - 1])) * 1e-9
         if n == 0:
             p.counts["gravity_no_accel"] += 1
-            self.add_velocity_prior(graph, j)       # nothing measured the change: V(j) has its bound alone
+            self.add_velocity_process(graph, j, T)  # nothing measured the change: V(j) has the process alone
             return
         rest = gravity_windows.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
-        T = (int(p.kf_t_ns[j]) - int(p.kf_t_ns[j - 1])) * 1e-9
         # the mean's error beyond the motion (factors/gravity.py); the samples' spread is motion, which the
         # velocity change models, and the white noise averages to ~0.002 m/s^2 over a window
         graph.add(gravity.velocity_gravity_factor(R(j), V(j - 1), V(j), f, self.up_ref, p.gravity_m_s2, T,
                                                   gravity.ACCEL_SIGMA_M_S2))
-        self.add_velocity_prior(graph, j, at_rest=rest)
+        self.add_velocity_process(graph, j, T, at_rest=rest)
         p.counts["gravity_used"] += 1
         p.counts["gravity_rest"] += int(rest)
 
