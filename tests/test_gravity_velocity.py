@@ -41,6 +41,25 @@ def test_velocity_gravity_factor_zero_at_truth_and_jacobians():
                                atol=1e-5)
 
 
+def test_velocity_markov_factor_zero_on_the_mean_and_jacobians():
+    # the process's mean is v1 = exp(-T / tau) v0: zero error there, and Jacobians -phi I, I
+    T = 0.8
+    phi = math.exp(-T / gravity.SPEED_CORRELATION_S)
+    v0 = np.array([1.2, -0.4, 0.1])
+    f = gravity.velocity_markov_factor(V(0), V(1), T)
+    vals = gtsam.Values()
+    vals.insert(V(0), v0)
+    vals.insert(V(1), phi * v0)
+    np.testing.assert_allclose(f.unwhitenedError(vals), 0.0, atol=1e-15)
+    vals.update(V(1), phi * v0 + np.array([0.3, 0.0, -0.2]))
+    # linear: central differences exact up to rounding (~1e-10 on whitened errors of ~1)
+    np.testing.assert_allclose(analytic_whitened_jacobian(f, vals), numerical_whitened_jacobian(f, vals),
+                               atol=1e-6)
+    # the step's sigma: the stationary sigma times sqrt(1 - phi^2), so a chain keeps sigma at every keyframe
+    sig = gravity.SPEED_SIGMA_M_S * math.sqrt(1.0 - phi * phi)
+    assert f.unwhitenedError(vals)[0] / sig == pytest.approx(0.3 / sig)
+
+
 def test_bad_inputs_are_refused():
     with pytest.raises(ValueError, match="finite specific force"):
         gravity.velocity_gravity_factor(R(1), V(0), V(1), np.array([np.nan, 0, 9.8]), UP_ENU, G0_M_S2, 1.0, 0.05)
@@ -48,6 +67,8 @@ def test_bad_inputs_are_refused():
         gravity.velocity_gravity_factor(R(1), V(0), V(1), np.array([0, 0, 9.8]), UP_ENU, G0_M_S2, 0.0, 0.05)
     with pytest.raises(ValueError, match="sigma > 0"):
         gravity.velocity_prior_factor(V(0), 0.0)
+    with pytest.raises(ValueError, match="tau > 0"):
+        gravity.velocity_markov_factor(V(0), V(1), 1.0, tau_s=0.0)
 
 
 def test_tilt_through_a_start_and_a_stop():
@@ -98,9 +119,11 @@ def walk():
     return meas, resolve(meas, RunOptions(frame="enu")).config
 
 
-def _tilt_rms_deg(est, meas, t0_s: float, t1_s: float) -> float:
-    """Tilt error RMS against the truth slerped to each estimate's own stamp (a walking phone turns at up
-    to several rad/s: a nearest-sample truth would be off by degrees)."""
+def _tilt_errors(est, meas, t0_s: float, t1_s: float):
+    """(tilt angle rad (n,), NEES of the two horizontal reference-axis components (n,)) against the truth
+    slerped to each estimate's own stamp (a walking phone turns at up to several rad/s: a nearest-sample
+    truth would be off by degrees). The error is Log(R_est R_true^T), about the reference axes as the
+    covariance (ENU: x, y are the tilt, z the heading)."""
     tr = meas.truth
     tt, Rt = tr.attitude_t_ns, Rotation.from_quat(tr.q_ref_body_wxyz[:, [1, 2, 3, 0]])
     t = est.t_ns
@@ -112,14 +135,21 @@ def _tilt_rms_deg(est, meas, t0_s: float, t1_s: float) -> float:
     R_true = Rt[j] * Rotation.from_rotvec((Rt[j].inv() * Rt[j + 1]).as_rotvec() * a[:, None])
     Re = Rotation.from_quat(est.q_ref_body_wxyz[sel][:, [1, 2, 3, 0]])
     c = np.sum(Re.inv().apply(UP_ENU) * R_true.inv().apply(UP_ENU), axis=1)
-    return float(np.degrees(np.sqrt(np.mean(np.arccos(np.clip(c, -1.0, 1.0)) ** 2))))
+    e = (Re * R_true.inv()).as_rotvec()[:, :2]
+    P = est.cov_att_rad2[sel][:, :2, :2]
+    return np.arccos(np.clip(c, -1.0, 1.0)), np.einsum("ni,ni->n", e, np.linalg.solve(P, e[:, :, None])[:, :, 0])
+
+
+def _tilt_rms_deg(est, meas, t0_s: float, t1_s: float) -> float:
+    return float(np.degrees(np.sqrt(np.mean(_tilt_errors(est, meas, t0_s, t1_s)[0] ** 2))))
 
 
 @pytest.mark.parametrize("name", ["isam2", "batch"])
 def test_walk_tilt_with_velocity_states(walk, name):
     # the tilt away from both ends (20-110 s) of a walk whose 1 s windows are off gravity by 2.9 deg RMS
     # (their linear acceleration, against the truth): below 0.4 deg. A window at rest reaches
-    # ACCEL_SIGMA / g = 0.29 deg, one in motion, alone, its 2.9 deg; measured 0.26 deg (isam2 and batch),
+    # ACCEL_SIGMA / g = 0.29 deg, one in motion, alone, its 2.9 deg; measured 0.26 deg (isam2 and batch;
+    # 0.27 with the Gauss-Markov velocity),
     # where the gated per-window model this replaces gave 0.55 / 0.54 deg on the same log: 0.4 deg sits
     # between the two, ~1.5x above the first
     meas, cfg = walk
@@ -127,6 +157,26 @@ def test_walk_tilt_with_velocity_states(walk, name):
     assert _tilt_rms_deg(dense_estimate(est, meas, cfg), meas, 20.0, 110.0) < 0.4
     c = est.diagnostics["counts"]
     assert c["gravity_used"] == c["keyframes"] - 1 and c["gravity_gated"] == 0     # every window, none gated
+
+
+def test_walk_tilt_covariance_is_consistent():
+    # tilt NEES per degree of freedom over three 2-minute walks (20-110 s, batch = smoothed isam2 here),
+    # pooled: within [0.5, 2], a covariance within a factor 2 of the squared error. The errors are not
+    # independent from keyframe to keyframe: they follow the velocity, correlated over its ~10 s
+    # (SPEED_CORRELATION_S), so the three walks give ~27 independent 2-dof samples, whose mean's 95 %
+    # chi-square band is [0.66, 1.38] per dof: the band holds it with room. With an independent speed bound
+    # per keyframe (the model this replaces) it read 4.2 at the epochs (1.9 / 4.2 / 6.4 per seed) and 4.6
+    # dense: each keyframe's bound told the smoother anew that the velocity is near zero, ruling out the
+    # velocity ramp a tilt error makes; measured now 0.80 at the epochs, 0.93 dense (0.42-1.27 per seed)
+    kf, dense = [], []
+    for seed in (0, 1, 2):
+        meas = simulate("handheld", duration_s=120.0, seed=seed, anonymous=True)
+        cfg = resolve(meas, RunOptions(frame="enu")).config
+        est = get_estimator("batch")(meas, cfg)
+        kf.append(_tilt_errors(est, meas, 20.0, 110.0)[1])
+        dense.append(_tilt_errors(dense_estimate(est, meas, cfg), meas, 20.0, 110.0)[1])
+    for nees in (np.concatenate(kf), np.concatenate(dense)):
+        assert 0.5 < np.mean(nees) / 2.0 < 2.0, np.mean(nees) / 2.0
 
 
 def test_gyro_density_of_a_walk_that_never_stops():
