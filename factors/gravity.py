@@ -80,6 +80,9 @@ ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: t
 SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
 REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
 SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
+ACCEL_BIAS_SIGMA_M_S2 = 0.05       # per axis, the constant bias state's prior: a consumer MEMS accelerometer
+                                    # after its maker's / the OS's offset calibration (the BMI160's and
+                                    # MPU-6500's uncalibrated zero-g offsets are +-40 / +-60 mg, ~0.4-0.6 m/s^2)
 SPEED_CORRELATION_S = 10.0          # a walker's velocity holds its direction between turns (~10 s indoors)
 
 
@@ -107,10 +110,13 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: np.ndarray, up_ref_unit: np.ndarray,
-                            g_m_s2: float, T_s: float, sigma_a_m_s2: float) -> gtsam.CustomFactor:
-    """The window's velocity change (module docstring): error v1 - v0 - T (R f - g up), m/s, 3-D.
+                            g_m_s2: float, T_s: float, sigma_a_m_s2: float, key_ba: int | None = None
+                            ) -> gtsam.CustomFactor:
+    """The window's velocity change (module docstring): error v1 - v0 - T (R (f - b_a) - g up), m/s, 3-D,
+    with the accelerometer's constant bias b_a (body frame) when ``key_ba`` is given.
 
-    Jacobians: R retracts as R Exp(xi), so d(R f)/dxi = -R [f]x and d(error)/dxi = T R [f]x."""
+    Jacobians: R retracts as R Exp(xi), so d(R f)/dxi = -R [f]x and d(error)/dxi = T R [f - b_a]x;
+    d(error)/d b_a = T R."""
     f = np.asarray(f_body_m_s2, dtype=float).copy()
     if not (f.shape == (3,) and np.all(np.isfinite(f))):
         raise ValueError(f"velocity gravity factor: expected a finite specific force (3,), got {f.tolist()}")
@@ -119,18 +125,28 @@ def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: n
                          f"{sigma_a_m_s2!r}")
     g_up = float(g_m_s2) * np.asarray(up_ref_unit, dtype=float)
     fx = _skew(f)
+    minus_I = np.asfortranarray(-np.eye(3))
+    plus_I = np.asfortranarray(np.eye(3))
 
     def error(this, values, H):
         Rm = values.atRot3(key_R).matrix()
-        e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ f - g_up)
+        if key_ba is None:
+            fc, fcx = f, fx
+        else:
+            ba = values.atVector(key_ba)
+            fc, fcx = f - ba, _skew(f - ba)
+        e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ fc - g_up)
         if H is not None:
-            H[0] = np.asfortranarray(T_s * Rm @ fx)
-            H[1] = np.asfortranarray(-np.eye(3))
-            H[2] = np.asfortranarray(np.eye(3))
+            H[0] = np.asfortranarray(T_s * Rm @ fcx)
+            H[1] = minus_I
+            H[2] = plus_I
+            if key_ba is not None:
+                H[3] = np.asfortranarray(T_s * Rm)
         return e
 
+    keys = [key_R, key_v0, key_v1] + ([] if key_ba is None else [key_ba])
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_a_m_s2) * T_s),
-                              gtsam.KeyVector([key_R, key_v0, key_v1]), error)
+                              gtsam.KeyVector(keys), error)
 
 
 def velocity_prior_factor(key_v: int, sigma_m_s: float, huber_k: float = SPEED_HUBER_K) -> gtsam.PriorFactorVector:
