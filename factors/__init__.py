@@ -25,9 +25,3 @@ def V(k: int) -> int:
     """Velocity of the sensor at keyframe k (3-vector, m/s, reference frame), on ground logs with an
     accelerometer (factors/gravity.py)."""
     return gtsam.symbol("v", k)
-
-
-def A(k: int) -> int:
-    """Accelerometer bias (3-vector, m/s^2, body frame), one constant per log on ground logs with an
-    accelerometer (factors/gravity.py)."""
-    return gtsam.symbol("a", k)

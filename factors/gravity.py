@@ -49,9 +49,21 @@ each window is the 3-D measurement of a velocity change::
     v_k+1 - v_k = T (R_ref_body(k+1) f_mean_body - g up_ref) + e,    e ~ N(0, (sigma_a T)^2 I)
 
 with sigma_a the window mean's error beyond the motion (an accelerometer's residual bias, 0.05 m/s^2;
-its white noise averages to ~0.002 m/s^2 over a 1 s window of a phone-grade MEMS), and a prior on every velocity: a carried sensor does not travel
-fast (``SPEED_SIGMA_M_S`` per axis, Huber so a faster stretch gives way instead of pulling the tilt), and
-a window at rest (the rest test above) stands still (``REST_SPEED_SIGMA_M_S``: a zero-velocity update).
+its white noise averages to ~0.002 m/s^2 over a 1 s window of a phone-grade MEMS). A constant bias is
+not white (N windows average it down as 1 / sqrt(N), which no data can do while the sensor does not
+turn); a constant bias state A(0) (prior 0.05 m/s^2 per axis) was tried and measured, and is not in the
+model: on BROAD 02 it moved the smoothed tilt 0.51 -> 0.54 deg (real-sensor settings RMSE 0.91 -> 1.02)
+and made the simulated walk (whose accelerometer has no bias) too cautious (NEES 0.45 per dof).
+The velocity is a carried sensor's: a first-order Gauss-Markov process (``velocity_markov_factor``: stationary ``SPEED_SIGMA_M_S`` per axis,
+correlation time ``SPEED_CORRELATION_S``, Huber so a faster stretch gives way instead of pulling the
+tilt), and a window at rest (the rest test above) stands still (``REST_SPEED_SIGMA_M_S``: a zero-velocity
+update). An independent bound per keyframe (the first version of this model) told the smoother at every
+keyframe anew that the velocity is near zero and so ruled out the velocity ramp that a tilt error makes
+(g * tilt per second) far more firmly than a walker's velocity, which keeps its direction between turns,
+allows: the tilt covariance came out ~2x too small in sigma (NEES 3.3-4.4 per 2 dof on the simulated walk).
+The price: a sensor turned by hand on the spot (BROAD) reverses its velocity within ~1 s, faster than a
+walker's 10 s, and the filtered / fixed-lag tilt there leans on the bound less (BROAD 02: 0.97 -> 1.34 deg;
+the smoothed tilt is unchanged); one correlation time does not fit both motions.
 The smoother then averages the specific force in the reference frame over as long as the velocity bound
 allows, with the attitude it estimates (gyro, field and gravity together) rather than a gyro
 extrapolation: VQF's low-pass of the accelerometer in an almost-inertial frame (Laidig & Seel 2023), as
@@ -80,9 +92,6 @@ ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: t
 SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
 REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
 SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
-ACCEL_BIAS_SIGMA_M_S2 = 0.05       # per axis, the constant bias state's prior: a consumer MEMS accelerometer
-                                    # after its maker's / the OS's offset calibration (the BMI160's and
-                                    # MPU-6500's uncalibrated zero-g offsets are +-40 / +-60 mg, ~0.4-0.6 m/s^2)
 SPEED_CORRELATION_S = 10.0          # a walker's velocity holds its direction between turns (~10 s indoors)
 
 
@@ -110,13 +119,10 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: np.ndarray, up_ref_unit: np.ndarray,
-                            g_m_s2: float, T_s: float, sigma_a_m_s2: float, key_ba: int | None = None
-                            ) -> gtsam.CustomFactor:
-    """The window's velocity change (module docstring): error v1 - v0 - T (R (f - b_a) - g up), m/s, 3-D,
-    with the accelerometer's constant bias b_a (body frame) when ``key_ba`` is given.
+                            g_m_s2: float, T_s: float, sigma_a_m_s2: float) -> gtsam.CustomFactor:
+    """The window's velocity change (module docstring): error v1 - v0 - T (R f - g up), m/s, 3-D.
 
-    Jacobians: R retracts as R Exp(xi), so d(R f)/dxi = -R [f]x and d(error)/dxi = T R [f - b_a]x;
-    d(error)/d b_a = T R."""
+    Jacobians: R retracts as R Exp(xi), so d(R f)/dxi = -R [f]x and d(error)/dxi = T R [f]x."""
     f = np.asarray(f_body_m_s2, dtype=float).copy()
     if not (f.shape == (3,) and np.all(np.isfinite(f))):
         raise ValueError(f"velocity gravity factor: expected a finite specific force (3,), got {f.tolist()}")
@@ -125,28 +131,18 @@ def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: n
                          f"{sigma_a_m_s2!r}")
     g_up = float(g_m_s2) * np.asarray(up_ref_unit, dtype=float)
     fx = _skew(f)
-    minus_I = np.asfortranarray(-np.eye(3))
-    plus_I = np.asfortranarray(np.eye(3))
 
     def error(this, values, H):
         Rm = values.atRot3(key_R).matrix()
-        if key_ba is None:
-            fc, fcx = f, fx
-        else:
-            ba = values.atVector(key_ba)
-            fc, fcx = f - ba, _skew(f - ba)
-        e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ fc - g_up)
+        e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ f - g_up)
         if H is not None:
-            H[0] = np.asfortranarray(T_s * Rm @ fcx)
-            H[1] = minus_I
-            H[2] = plus_I
-            if key_ba is not None:
-                H[3] = np.asfortranarray(T_s * Rm)
+            H[0] = np.asfortranarray(T_s * Rm @ fx)
+            H[1] = np.asfortranarray(-np.eye(3))
+            H[2] = np.asfortranarray(np.eye(3))
         return e
 
-    keys = [key_R, key_v0, key_v1] + ([] if key_ba is None else [key_ba])
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_a_m_s2) * T_s),
-                              gtsam.KeyVector(keys), error)
+                              gtsam.KeyVector([key_R, key_v0, key_v1]), error)
 
 
 def velocity_prior_factor(key_v: int, sigma_m_s: float, huber_k: float = SPEED_HUBER_K) -> gtsam.PriorFactorVector:

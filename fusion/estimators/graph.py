@@ -35,7 +35,7 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from factors import A, B, H, R, V
+from factors import B, H, R, V
 from factors import bias_random_walk, gravity, gyro, heading, mag_heading, magnetometer, priors, rest
 from fusion import frames
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
@@ -135,14 +135,7 @@ class GraphBuilder:
         """(key, initial value) of the builder's own states at keyframe k beyond R(k) and B(k): the
         velocity V(k) on ground logs with an accelerometer (factors/gravity.py), else none. The solvers
         insert them with R(k) and B(k) (and stamp them alike in the fixed-lag window)."""
-        if not self.use_gravity:
-            return []
-        return [(V(k), np.zeros(3))] + ([(A(0), np.zeros(3))] if k == 0 else [])
-
-    def constant_keys(self) -> list:
-        """The builder's per-log constants (the accelerometer bias A(0) on the ground), which a fixed-lag
-        smoother must keep in its window (re-stamped at every keyframe, as the hard-iron state)."""
-        return [A(0)] if self.use_gravity else []
+        return [(V(k), np.zeros(3))] if self.use_gravity else []
 
     def add_velocity_prior(self, graph, j: int, at_rest: bool = False) -> None:
         """The bound on V(j) (factors/gravity.py): a carried sensor's speed, or standing still at rest."""
@@ -174,7 +167,7 @@ class GraphBuilder:
         # the mean's error beyond the motion (factors/gravity.py); the samples' spread is motion, which the
         # velocity change models, and the white noise averages to ~0.002 m/s^2 over a window
         graph.add(gravity.velocity_gravity_factor(R(j), V(j - 1), V(j), f, self.up_ref, p.gravity_m_s2, T,
-                                                  gravity.ACCEL_SIGMA_M_S2, key_ba=A(0)))
+                                                  gravity.ACCEL_SIGMA_M_S2))
         self.add_velocity_process(graph, j, T, at_rest=rest)
         p.counts["gravity_used"] += 1
         p.counts["gravity_rest"] += int(rest)
@@ -339,9 +332,6 @@ def prior_graph(prob: Problem, builder: GraphBuilder, al: Alignment) -> gtsam.No
         g.add(bias_random_walk.bias_prior_factor(B(0), builder.config.gyro_bias_prior_sigma_rad_s))
     builder.add_mag_factors(g, 0, np.zeros(3) if al.bias0_rad_s is None else np.asarray(al.bias0_rad_s, float))
     builder.add_velocity_prior(g, 0)
-    if builder.use_gravity:                    # the accelerometer's constant bias (factors/gravity.py)
-        g.add(gtsam.PriorFactorVector(A(0), np.zeros(3),
-                                      gtsam.noiseModel.Isotropic.Sigma(3, gravity.ACCEL_BIAS_SIGMA_M_S2)))
     if builder.config.hard_iron:
         g.add(gtsam.PriorFactorVector(H(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
             3, builder.config.hard_iron_prior_sigma_T * 1e9)))     # nT inside the graph
@@ -374,7 +364,6 @@ def isam2_params(config: EstimatorConfig) -> gtsam.ISAM2Params:
     tmap.insert(("r", np.full(3, config.relin_threshold_rot_rad)))
     tmap.insert(("b", np.full(3, config.relin_threshold_bias_rad_s)))
     tmap.insert(("h", np.full(3, 1.0)))          # hard-iron state, nT
-    tmap.insert(("a", np.full(3, 0.01)))         # accelerometer bias, m/s^2 (a tenth of its prior)
     tmap.insert(("v", np.full(3, 1.0)))          # velocity, m/s: every factor is linear in it (relinearising
                                                  # it changes no Jacobian), so only a large move triggers it
     params.setRelinearizeThreshold(tmap)

@@ -112,8 +112,6 @@ class IncrementalGraph:
             self.stamps[key] = t
         if self.config.hard_iron:
             self.stamps[H(0)] = t       # re-stamped so the fixed-lag smoother keeps the constant state
-        for key in self.builder.constant_keys():
-            self.stamps[key] = t        # the builder's constants alike (accelerometer bias)
         last = k + 1 == self.prob.n_keyframes - 1
         if (k + 1) % self.config.keyframes_per_update == 0 or last:
             self._flush(k + 1)
