@@ -61,9 +61,10 @@ update). An independent bound per keyframe (the first version of this model) tol
 keyframe anew that the velocity is near zero and so ruled out the velocity ramp that a tilt error makes
 (g * tilt per second) far more firmly than a walker's velocity, which keeps its direction between turns,
 allows: the tilt covariance came out ~2x too small in sigma (NEES 3.3-4.4 per 2 dof on the simulated walk).
-The price: a sensor turned by hand on the spot (BROAD) reverses its velocity within ~1 s, faster than a
-walker's 10 s, and the filtered / fixed-lag tilt there leans on the bound less (BROAD 02: 0.97 -> 1.34 deg;
-the smoothed tilt is unchanged); one correlation time does not fit both motions.
+The price: a sensor turned by hand on the spot (BROAD) reverses its velocity within ~1 s, faster than
+the 3 s, and the filtered / fixed-lag tilt there leans on the bound less (BROAD 02: 0.97 -> 1.21 deg; the
+smoothed tilt is unchanged); one correlation time does not fit every motion (10 s, a walker's leg alone,
+gave 1.34 there and 1.73 -> 1.97 deg tilt on the front-pocket phone trial; 3 s gives 1.75).
 The smoother then averages the specific force in the reference frame over as long as the velocity bound
 allows, with the attitude it estimates (gyro, field and gravity together) rather than a gyro
 extrapolation: VQF's low-pass of the accelerometer in an almost-inertial frame (Laidig & Seel 2023), as
@@ -92,7 +93,8 @@ ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: t
 SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
 REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
 SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
-SPEED_CORRELATION_S = 10.0          # a walker's velocity holds its direction between turns (~10 s indoors)
+SPEED_CORRELATION_S = 3.0           # a carried sensor's velocity: a walker's turns (legs of 5-15 s indoors: one
+                                    # axis of the velocity falls to 1/e in a few s) and the hand's reversals (~1 s)
 
 
 def predict_up_body(R_ref_body: gtsam.Rot3, up_ref_unit: np.ndarray) -> np.ndarray:

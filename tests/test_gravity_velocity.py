@@ -149,7 +149,7 @@ def test_walk_tilt_with_velocity_states(walk, name):
     # the tilt away from both ends (20-110 s) of a walk whose 1 s windows are off gravity by 2.9 deg RMS
     # (their linear acceleration, against the truth): below 0.4 deg. A window at rest reaches
     # ACCEL_SIGMA / g = 0.29 deg, one in motion, alone, its 2.9 deg; measured 0.26 deg (isam2 and batch;
-    # 0.27 with the Gauss-Markov velocity),
+    # 0.26 with the Gauss-Markov velocity),
     # where the gated per-window model this replaces gave 0.55 / 0.54 deg on the same log: 0.4 deg sits
     # between the two, ~1.5x above the first
     meas, cfg = walk
@@ -161,13 +161,13 @@ def test_walk_tilt_with_velocity_states(walk, name):
 
 def test_walk_tilt_covariance_is_consistent():
     # tilt NEES per degree of freedom over three 2-minute walks (20-110 s, batch = smoothed isam2 here),
-    # pooled: within [0.5, 2], a covariance within a factor 2 of the squared error. The errors are not
-    # independent from keyframe to keyframe: they follow the velocity, correlated over its ~10 s
-    # (SPEED_CORRELATION_S), so the three walks give ~27 independent 2-dof samples, whose mean's 95 %
-    # chi-square band is [0.66, 1.38] per dof: the band holds it with room. With an independent speed bound
-    # per keyframe (the model this replaces) it read 4.2 at the epochs (1.9 / 4.2 / 6.4 per seed) and 4.6
+    # pooled: within [0.5, 2], a covariance within a factor 2 of the squared error (sigma within 1.4x).
+    # The errors are not independent from keyframe to keyframe (they follow the velocity, correlated over
+    # SPEED_CORRELATION_S, and the gyro's chain), so one walk's NEES scatters widely (0.7 / 1.3 / 2.2 at
+    # the epochs, measured) and only the pool is held to the band. With an independent speed bound per
+    # keyframe (the model this replaces) it read 4.2 at the epochs (1.9 / 4.2 / 6.4 per seed) and 4.6
     # dense: each keyframe's bound told the smoother anew that the velocity is near zero, ruling out the
-    # velocity ramp a tilt error makes; measured now 0.80 at the epochs, 0.93 dense (0.42-1.27 per seed)
+    # velocity ramp a tilt error makes; measured now 1.42 at the epochs, 1.60 dense
     kf, dense = [], []
     for seed in (0, 1, 2):
         meas = simulate("handheld", duration_s=120.0, seed=seed, anonymous=True)
