@@ -132,15 +132,16 @@ def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: n
         raise ValueError(f"velocity gravity factor: expected T > 0 s and sigma > 0 m/s^2, got {T_s!r}, "
                          f"{sigma_a_m_s2!r}")
     g_up = float(g_m_s2) * np.asarray(up_ref_unit, dtype=float)
-    fx = _skew(f)
+    Tfx = T_s * _skew(f)
+    minus_I, plus_I = np.asfortranarray(-np.eye(3)), np.asfortranarray(np.eye(3))   # built once, not per call
 
     def error(this, values, H):
         Rm = values.atRot3(key_R).matrix()
         e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ f - g_up)
         if H is not None:
-            H[0] = np.asfortranarray(T_s * Rm @ fx)
-            H[1] = np.asfortranarray(-np.eye(3))
-            H[2] = np.asfortranarray(np.eye(3))
+            H[0] = np.asfortranarray(Rm @ Tfx)
+            H[1] = minus_I
+            H[2] = plus_I
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_a_m_s2) * T_s),
