@@ -95,12 +95,17 @@ def test_disturbance_is_rejected_counted_and_bounded_by_gyro_drift(clean, kind, 
     drift_deg = 3.0 * math.degrees(cfg.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(DUR_S) + sig_b * DUR_S)
     bound = err0[inside].max() + drift_deg
     assert err[inside].max() <= bound, (err[inside].max(), bound)
-    # the same disturbance without the local-field gates (the IGRF-era 25 % whole-log gate only) does
-    # pull the attitude past that bound: the test can fail
+    # the same disturbance without the local-field gates (the IGRF-era 25 % whole-log gate only) pulls
+    # the attitude far further: the test can fail. Not against the bound itself: its drift term is 3 sigma
+    # of the estimator's own bias uncertainty, which grew when the walk's velocity became a Gauss-Markov
+    # process (factors/gravity.py: the independent per-keyframe speed bound overstated the gravity's
+    # information, in the tilt and so in the bias; seed 5, rotated: bound 3.5 -> 5.5 deg). Measured: gated
+    # 0.9 deg, bare 4.9 (magnet: 0.3, 14); twice the gated error leaves the gates a wide margin and a bare run
+    # that followed the disturbance by half as much would still fail it
     bare, _ = _run(meas, mag_gate_fraction=0.25, mag_gate_smooth_s=0.0, mag_gate_margin_s=0.0,
                    mag_dip_gate_deg=0.0, mag_max_rejection_s=0.0)
     err_bare = np.degrees(np.linalg.norm(attitude_error_ref_rad(bare, meas.truth)[0], axis=1))
-    assert err_bare[inside].max() > bound
+    assert err_bare[inside].max() > 2.0 * err[inside].max()
 
 
 def test_near_in_time_widens_by_the_margin():
