@@ -92,7 +92,7 @@ DEFAULT_REST_SIGMA_RAD = 0.05 / G0_M_S2                 # a MEMS accelerometer's
 ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: that residual bias
 SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
 REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
-SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
+SPEED_HUBER_K = 2.5                 # the velocity bound / process is quadratic within 2.5 sigma, linear beyond
 SPEED_CORRELATION_S = 3.0           # a carried sensor's velocity: a walker's turns (legs of 5-15 s indoors: one
                                     # axis of the velocity falls to 1/e in a few s) and the hand's reversals (~1 s)
 

@@ -13,8 +13,9 @@ Graph, per keyframe interval k -> k+1 (keyframes every ``keyframe_dt_s`` on gyro
     V(k), V(k+1), R(k+1) --gravity (velocity)    ground logs with an accelerometer (frame ned/enu,
                                                  ``config.gravity``): the interval's specific force moved
                                                  into keyframe k+1's frame measures the velocity change
-                                                 V(k) -> V(k+1) through R(k+1); V(k+1) gets a speed bound
-                                                 (zero velocity at rest) (factors/gravity.py)
+                                                 V(k) -> V(k+1) through R(k+1)
+    V(k) --Gauss-Markov (sigma, tau)--> V(k+1)   a carried sensor's velocity; V(k+1) = 0 at rest; V(0) and
+                                                 V after a gap: the stationary bound (factors/gravity.py)
     R(0): prior from the alignment (TRIAD / Wahba / single vector with a wide weak axis)
     B(0): prior N(0, turn-on spread)
 
