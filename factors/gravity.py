@@ -49,9 +49,22 @@ each window is the 3-D measurement of a velocity change::
     v_k+1 - v_k = T (R_ref_body(k+1) f_mean_body - g up_ref) + e,    e ~ N(0, (sigma_a T)^2 I)
 
 with sigma_a the window mean's error beyond the motion (an accelerometer's residual bias, 0.05 m/s^2;
-its white noise averages to ~0.002 m/s^2 over a 1 s window of a phone-grade MEMS), and a prior on every velocity: a carried sensor does not travel
-fast (``SPEED_SIGMA_M_S`` per axis, Huber so a faster stretch gives way instead of pulling the tilt), and
-a window at rest (the rest test above) stands still (``REST_SPEED_SIGMA_M_S``: a zero-velocity update).
+its white noise averages to ~0.002 m/s^2 over a 1 s window of a phone-grade MEMS). A constant bias is
+not white (N windows average it down as 1 / sqrt(N), which no data can do while the sensor does not
+turn); a constant bias state A(0) (prior 0.05 m/s^2 per axis) was tried and measured, and is not in the
+model: on BROAD 02 it moved the smoothed tilt 0.51 -> 0.54 deg (real-sensor settings RMSE 0.91 -> 1.02)
+and made the simulated walk (whose accelerometer has no bias) too cautious (NEES 0.45 per dof).
+The velocity is a carried sensor's: a first-order Gauss-Markov process (``velocity_markov_factor``: stationary ``SPEED_SIGMA_M_S`` per axis,
+correlation time ``SPEED_CORRELATION_S``, Huber so a faster stretch gives way instead of pulling the
+tilt), and a window at rest (the rest test above) stands still (``REST_SPEED_SIGMA_M_S``: a zero-velocity
+update). An independent bound per keyframe (the first version of this model) told the smoother at every
+keyframe anew that the velocity is near zero and so ruled out the velocity ramp that a tilt error makes
+(g * tilt per second) far more firmly than a walker's velocity, which keeps its direction between turns,
+allows: the tilt covariance came out ~2x too small in sigma (NEES 3.3-4.4 per 2 dof on the simulated walk).
+The price: a sensor turned by hand on the spot (BROAD) reverses its velocity within ~1 s, faster than
+the 3 s, and the filtered / fixed-lag tilt there leans on the bound less (BROAD 02: 0.97 -> 1.21 deg; the
+smoothed tilt is unchanged); one correlation time does not fit every motion (10 s, a walker's leg alone,
+gave 1.34 there and 1.73 -> 1.97 deg tilt on the front-pocket phone trial; 3 s gives 1.75).
 The smoother then averages the specific force in the reference frame over as long as the velocity bound
 allows, with the attitude it estimates (gyro, field and gravity together) rather than a gyro
 extrapolation: VQF's low-pass of the accelerometer in an almost-inertial frame (Laidig & Seel 2023), as
@@ -79,7 +92,9 @@ DEFAULT_REST_SIGMA_RAD = 0.05 / G0_M_S2                 # a MEMS accelerometer's
 ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: that residual bias
 SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
 REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
-SPEED_HUBER_K = 2.5                 # the velocity prior is quadratic within 2.5 sigma (5 m/s), linear beyond
+SPEED_HUBER_K = 2.5                 # the velocity bound / process is quadratic within 2.5 sigma, linear beyond
+SPEED_CORRELATION_S = 3.0           # a carried sensor's velocity: a walker's turns (legs of 5-15 s indoors: one
+                                    # axis of the velocity falls to 1/e in a few s) and the hand's reversals (~1 s)
 
 
 def predict_up_body(R_ref_body: gtsam.Rot3, up_ref_unit: np.ndarray) -> np.ndarray:
@@ -117,15 +132,16 @@ def velocity_gravity_factor(key_R: int, key_v0: int, key_v1: int, f_body_m_s2: n
         raise ValueError(f"velocity gravity factor: expected T > 0 s and sigma > 0 m/s^2, got {T_s!r}, "
                          f"{sigma_a_m_s2!r}")
     g_up = float(g_m_s2) * np.asarray(up_ref_unit, dtype=float)
-    fx = _skew(f)
+    Tfx = T_s * _skew(f)
+    minus_I, plus_I = np.asfortranarray(-np.eye(3)), np.asfortranarray(np.eye(3))   # built once, not per call
 
     def error(this, values, H):
         Rm = values.atRot3(key_R).matrix()
         e = values.atVector(key_v1) - values.atVector(key_v0) - T_s * (Rm @ f - g_up)
         if H is not None:
-            H[0] = np.asfortranarray(T_s * Rm @ fx)
-            H[1] = np.asfortranarray(-np.eye(3))
-            H[2] = np.asfortranarray(np.eye(3))
+            H[0] = np.asfortranarray(Rm @ Tfx)
+            H[1] = minus_I
+            H[2] = plus_I
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_a_m_s2) * T_s),
@@ -140,3 +156,35 @@ def velocity_prior_factor(key_v: int, sigma_m_s: float, huber_k: float = SPEED_H
     if huber_k > 0:
         model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
     return gtsam.PriorFactorVector(key_v, np.zeros(3), model)
+
+
+def velocity_markov_factor(key_v0: int, key_v1: int, T_s: float, sigma_m_s: float = SPEED_SIGMA_M_S,
+                           tau_s: float = SPEED_CORRELATION_S,
+                           huber_k: float = SPEED_HUBER_K) -> gtsam.CustomFactor:
+    """A carried sensor's velocity as a first-order Gauss-Markov process (stationary sigma ``sigma_m_s`` per
+    axis, correlation time ``tau_s``): v1 = phi v0 + w, phi = exp(-T / tau), w ~ N(0, sigma^2 (1 - phi^2) I).
+
+    A walker's velocity is not independent from keyframe to keyframe: it keeps its direction between
+    turns. Independent per-keyframe bounds would each tell the smoother again that the velocity is near
+    zero, and a tilt error (a velocity ramp of g * tilt per second) would be ruled out by N such
+    measurements as if they were independent: the covariance of the tilt came out ~3.5x too small
+    (NEES 7.4 per 2 dof on the simulated walk). The process carries the bound once per correlation time.
+
+    A ``CustomFactor`` (2 keys, linear): GTSAM's BetweenFactorVector is v1 - v0, phi = 1 only."""
+    if not (T_s > 0.0 and sigma_m_s > 0.0 and tau_s > 0.0):
+        raise ValueError(f"velocity process: expected T > 0 s, sigma > 0 m/s and tau > 0 s, got {T_s!r}, "
+                         f"{sigma_m_s!r}, {tau_s!r}")
+    phi = math.exp(-T_s / tau_s)
+    model = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_m_s) * math.sqrt(1.0 - phi * phi))
+    if huber_k > 0:
+        model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
+    H0 = np.asfortranarray(-phi * np.eye(3))
+    H1 = np.asfortranarray(np.eye(3))
+
+    def error(this, values, H):
+        if H is not None:
+            H[0] = H0
+            H[1] = H1
+        return values.atVector(key_v1) - phi * values.atVector(key_v0)
+
+    return gtsam.CustomFactor(model, gtsam.KeyVector([key_v0, key_v1]), error)
