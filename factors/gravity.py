@@ -83,18 +83,16 @@ import gtsam
 import numpy as np
 
 from fusion.constants import G0_M_S2   # standard gravity, when the site is not known
+from fusion.constants import (ACCEL_SIGMA_M_S2, REST_SPEED_SIGMA_M_S, SPEED_CORRELATION_S,  # noqa: F401
+                              SPEED_HUBER_K, SPEED_SIGMA_M_S)
 
 DEFAULT_GATE_M_S2 = 0.3
 DEFAULT_LEVER_M = 0.1               # sensor offset from the rotation centre assumed by the rate gate
 DEFAULT_MAX_RATE_RAD_S = math.sqrt(DEFAULT_GATE_M_S2 / DEFAULT_LEVER_M)
 DEFAULT_SIGMA_RAD = DEFAULT_GATE_M_S2 / G0_M_S2
 DEFAULT_REST_SIGMA_RAD = 0.05 / G0_M_S2                 # a MEMS accelerometer's residual bias, 0.05 m/s^2
-ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: that residual bias
-SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
-REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
-SPEED_HUBER_K = 2.5                 # the velocity bound / process is quadratic within 2.5 sigma, linear beyond
-SPEED_CORRELATION_S = 3.0           # a carried sensor's velocity: a walker's turns (legs of 5-15 s indoors: one
-                                    # axis of the velocity falls to 1/e in a few s) and the hand's reversals (~1 s)
+# the carried sensor's velocity model: defined in fusion/constants.py (setup prints them with their sources)
+
 
 
 def predict_up_body(R_ref_body: gtsam.Rot3, up_ref_unit: np.ndarray) -> np.ndarray:

@@ -38,3 +38,12 @@ def normal_gravity_m_s2(lat_deg: float, alt_m: float) -> float:
 # calibration (fusion.calibrate).
 REST_RATE_RAD_S = math.radians(2.0)        # mean (bias-corrected) rate below this
 REST_SPREAD_M_S2 = 0.5                     # and the specific force's spread below this
+
+# The graph's gravity model on the ground (factors/gravity.py: the window's velocity change, a carried
+# sensor's velocity as a Gauss-Markov process); fusion.estimators.setup prints them as model numbers.
+ACCEL_SIGMA_M_S2 = 0.05             # a window mean's error beyond the motion: that residual bias
+SPEED_SIGMA_M_S = 2.0               # per axis: a brisk walk (1.5 m/s) plus a hand's swing; Huber beyond
+REST_SPEED_SIGMA_M_S = 0.02         # still windows: a hand-held or table-top sensor's residual drift speed
+SPEED_HUBER_K = 2.5                 # the velocity bound / process is quadratic within 2.5 sigma, linear beyond
+SPEED_CORRELATION_S = 3.0           # a carried sensor's velocity: a walker's turns (legs of 5-15 s indoors: one
+                                    # axis of the velocity falls to 1/e in a few s) and the hand's reversals (~1 s)

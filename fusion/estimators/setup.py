@@ -24,6 +24,7 @@ from typing import Optional
 
 import numpy as np
 
+from fusion.constants import ACCEL_SIGMA_M_S2, REST_SPEED_SIGMA_M_S, SPEED_CORRELATION_S, SPEED_SIGMA_M_S
 from fusion.errors import ConfigError
 from fusion.estimators import noise_id
 from fusion.estimators.base import EstimatorConfig, config_from_profiles
@@ -275,7 +276,8 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
     # --- gravity direction (ground logs with an accelerometer)
     if ground and meas.accel_body_m_s2 is not None and over.get("gravity", True):
         grow, gsig = _gravity_sigma(meas, base, kf_dt, gyro_name is None)
-        rows.append(grow)
+        rows.append(dataclasses.replace(grow, source=grow.source + " (the MEKF's up-direction factor)"))
+        rows += _velocity_model_rows()
         if gsig is not None:
             over["gravity_sigma_rad"] = gsig
     # --- gyro calibration state (scale, cross-axis, time offset): factors/gyro_calibration.py
@@ -357,6 +359,19 @@ def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd
                             toff_src + f"; {'estimated' if toff_on else 'not estimated'} ({toff_why})"))
     return rows, {"gyro_calibration": True, "calib_scale_prior_sigma": scale, "calib_misalign_prior_sigma_rad": misalign,
                   "calib_time_offset_prior_sigma_s": toff, "gyro_time_offset": bool(toff_on)}
+
+
+def _velocity_model_rows() -> list:
+    """The graph's gravity model on the ground (factors/gravity.py), each number with its source."""
+    return [
+        ModelNumber("accel_window_sigma", ACCEL_SIGMA_M_S2, "m/s^2", "default: a MEMS accelerometer's residual "
+                    "bias, the error of a keyframe window's mean specific force beyond the motion"),
+        ModelNumber("velocity_sigma", SPEED_SIGMA_M_S, "m/s", "default: a carried sensor (a brisk walk plus a "
+                    "hand's swing), per axis, Huber beyond 2.5 sigma"),
+        ModelNumber("velocity_correlation", SPEED_CORRELATION_S, "s", "default: a carried sensor's turns and "
+                    "reversals (chosen on the simulated handheld walk, checked on BROAD and the phone trials)"),
+        ModelNumber("rest_velocity_sigma", REST_SPEED_SIGMA_M_S, "m/s", "default: a still window's residual drift"),
+    ]
 
 
 def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, from_data: bool):
