@@ -216,7 +216,19 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
     ground = frame in ("ned", "enu")
     ref_field = None
     dip_spread_T = 0.0
-    use_local = options.field_model == "local" or (options.field_model == "auto" and ground and mag_name is None)
+    finite = np.all(np.isfinite(meas.b_body_T), axis=1)
+    mp_named = None
+    if mag_name is not None:
+        mp_named = get_mag_profile(mag_name)
+        if nm is not None:
+            mp_named = nm.apply_to_mag_profile(mp_named)
+    departs = None
+    if options.field_model == "auto" and ground and mag_name is not None:
+        # a profile describes the sensor, not the building it is carried through: whether IGRF is the
+        # reference is the data's to say (_field_departs_from_igrf), for a known magnetometer too
+        departs = _field_departs_from_igrf(meas, frame, finite, _profile_mag_sigma(mp_named))
+    use_local = options.field_model == "local" or (options.field_model == "auto" and ground and (
+        mag_name is None or departs is not None))
     if use_local and not ground:
         raise ConfigError(f"field_model 'local': a constant local field applies to the ground frames ned / enu, got "
                           f"frame {frame!r}")
@@ -226,35 +238,41 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         over["heading_reference_sigma_rad"] = heading_sigma
         rows += frow
         warns += fwarn
+        if departs is not None:
+            warns.append(f"{meas.source}: the field departs from IGRF-14 beyond the {mag_name} profile's noise "
+                         f"({departs}): the local field is the reference and its model error is estimated from the "
+                         f"log (--field-model igrf keeps IGRF)")
         over["ref_field_T"] = ref_field
         # against a local field measured in the log, a departure from it is a disturbance: VQF's tests
         # (Laidig & Seel 2023) sample by sample instead of the wide whole-log gate an IGRF reference needs
         over.update(LOCAL_FIELD_GATES)
     else:
         rows.append(ModelNumber("reference_field", "IGRF-14", "", "IGRF-14 at the log's position and time"
-                                + ("" if not ground else " (profile sensor: the field is taken as IGRF's)")))
+                                + ("" if not ground else " (profile sensor; the log's field is IGRF's within the "
+                                   "profile's noise)")))
 
     # --- magnetometer noise
-    finite = np.all(np.isfinite(meas.b_body_T), axis=1)
-    if mag_name is not None and not options.noise_from_log:
-        mp = get_mag_profile(mag_name)
-        if nm is not None:
-            mp = nm.apply_to_mag_profile(mp)
-        mag_sigma = max(math.sqrt(mp.noise_sigma_T**2 + (mp.lsb_T**2 / 12.0 if mp.quantize else 0.0)), 1e-9)
+    if mag_name is not None and not options.noise_from_log and not use_local:
+        mag_sigma = _profile_mag_sigma(mp_named)
         rows.append(ModelNumber("mag_sigma", mag_sigma * 1e9, "nT", f"noise file {options.noise_file}" if nm is not None
                                 else f"profile {mag_name}"))
     else:
-        mp = get_mag_profile("ideal")
-        est_m = noise_id.white_noise(meas.mag_t_ns[finite], meas.b_body_T[finite], correlated=False)
-        white = est_m.value if est_m is not None else 0.0
-        white_src = f"estimated from this log ({est_m.method}, {est_m.windows} windows)" if est_m is not None else (
-            f"default: {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT (too few samples to estimate it: {int(finite.sum())} of "
-            f"{4 * noise_id.MIN_WINDOW_SAMPLES} needed)")
-        if est_m is None:
-            white = UNKNOWN_MAG_SIGMA_T
-            warns.append(f"{meas.source}: {int(finite.sum())} magnetometer samples are too few to estimate their noise; "
-                         f"the default {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT is used (--mag PROFILE or --noise NOISE.yaml to "
-                         f"give it)")
+        est_m = None
+        if mag_name is not None and not options.noise_from_log:
+            # the sensor's white noise is the profile's; the field model's error (the building) is the log's
+            white, white_src = _profile_mag_sigma(mp_named), (f"noise file {options.noise_file}" if nm is not None
+                                                              else f"profile {mag_name}")
+        else:
+            est_m = noise_id.white_noise(meas.mag_t_ns[finite], meas.b_body_T[finite], correlated=False)
+            white = est_m.value if est_m is not None else 0.0
+            white_src = f"estimated from this log ({est_m.method}, {est_m.windows} windows)" if est_m is not None else (
+                f"default: {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT (too few samples to estimate it: {int(finite.sum())} of "
+                f"{4 * noise_id.MIN_WINDOW_SAMPLES} needed)")
+            if est_m is None:
+                white = UNKNOWN_MAG_SIGMA_T
+                warns.append(f"{meas.source}: {int(finite.sum())} magnetometer samples are too few to estimate their "
+                             f"noise; the default {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT is used (--mag PROFILE or --noise "
+                             f"NOISE.yaml to give it)")
         if nm is not None and nm.mag_noise_sigma_T is not None:
             white = nm.mag_noise_sigma_T
         b_model = (np.tile(np.asarray(ref_field), (int(finite.sum()), 1)) if ref_field is not None
@@ -400,6 +418,34 @@ def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, fr
                                    f"{est.windows} windows; below the default, which is kept)"), None
     return ModelNumber("gravity_sigma", math.degrees(est.value), "deg", f"estimated from this log ({est.method}, "
                        f"{est.windows} windows)", math.degrees(est.sigma)), est.value
+
+
+def _profile_mag_sigma(mp) -> float:
+    """A magnetometer profile's per-sample sigma (T): white noise and its LSB's quantisation."""
+    return max(math.sqrt(mp.noise_sigma_T**2 + (mp.lsb_T**2 / 12.0 if mp.quantize else 0.0)), 1e-9)
+
+
+# a profile magnetometer on the ground keeps IGRF as its reference unless the log's |B| departs from
+# IGRF's by more than this (a calibrated magnetometer's residual scale error: ~1-2 %; the warning in
+# _local_field uses the same 5 %) ...
+FIELD_DEPARTURE_FRACTION = 0.05
+
+
+def _field_departs_from_igrf(meas: Measurements, frame: str, finite: np.ndarray, white_T: float):
+    """Why the log's field is not IGRF's for a profile magnetometer, or None: its |B| spread about IGRF's
+    beyond the white noise (noise_id.field_model_error_T: a spatially varying building field; a global
+    scale is not counted) or its median |B| off IGRF's by more than FIELD_DEPARTURE_FRACTION (a uniform one)."""
+    if finite.sum() < 10:
+        return None
+    b_model = _model_field(meas, frame, finite)
+    err = noise_id.field_model_error_T(meas.b_body_T[finite], b_model, white_T)
+    ratio = float(np.median(np.linalg.norm(meas.b_body_T[finite], axis=1) / np.linalg.norm(b_model, axis=1)))
+    why = []
+    if err > 0.0:
+        why.append(f"|B| varies about IGRF's by {err * 1e9:.0f} nT beyond {white_T * 1e9:.0f} nT of white noise")
+    if abs(ratio - 1.0) > FIELD_DEPARTURE_FRACTION:
+        why.append(f"median |B| {100.0 * (ratio - 1.0):+.1f} % off IGRF's")
+    return "; ".join(why) or None
 
 
 def _has_rest(meas: Measurements) -> bool:
