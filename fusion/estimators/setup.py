@@ -291,6 +291,8 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
                                 "or of the dip against gravity (x |B|), beyond the white noise, shared by a keyframe's samples"))
         rows.append(ModelNumber("mag_sigma", mag_sigma * 1e9, "nT", f"white noise and the field model error over "
                                 f"{per_kf:.0f} samples per keyframe"))
+        if use_local and options.declination_deg is None and err > 0.0:
+            _widen_heading_reference(rows, over, ref_field, err)
     # --- gravity direction (ground logs with an accelerometer)
     if ground and meas.accel_body_m_s2 is not None and over.get("gravity", True):
         grow, gsig = _gravity_sigma(meas, base, kf_dt, gyro_name is None)
@@ -418,6 +420,29 @@ def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, fr
                                    f"{est.windows} windows; below the default, which is kept)"), None
     return ModelNumber("gravity_sigma", math.degrees(est.value), "deg", f"estimated from this log ({est.method}, "
                        f"{est.windows} windows)", math.degrees(est.sigma)), est.value
+
+
+def _widen_heading_reference(rows: list, over: dict, ref_field, err_T: float) -> None:
+    """The heading reference's sigma (``_local_field``) at least what the field's measured variation along
+    the path, ``err_T``, would turn north by: the building's field across the vertical plane (the part no
+    sensor here measures) is taken as large as the larger of its two measured parts, its departure in the
+    vertical plane and its variation along the path. Measured on the simulated walk: with the vertical
+    plane alone, seed 5 (60 s) put north 8.1 deg off against a 1.9 deg sigma (the building's mean field
+    happened to lie nearly across that plane)."""
+    b_h = math.hypot(ref_field[0], ref_field[1])
+    if not b_h > 0:
+        return
+    sig = err_T / math.sqrt(2.0) / b_h
+    if sig <= over.get("heading_reference_sigma_rad", 0.0):
+        return
+    over["heading_reference_sigma_rad"] = sig
+    for i, r in enumerate(rows):
+        if r.name == "heading_reference_sigma":
+            rows[i] = ModelNumber(r.name, math.degrees(sig), r.unit, f"estimated from this log: the field varies "
+                                  f"along the path by {err_T * 1e6:.1f} uT beyond the white noise (more than its "
+                                  f"departure from IGRF-14 in its vertical plane); as much across that plane would "
+                                  f"turn north by this (not measurable: added to the attitude covariance about the "
+                                  f"vertical)")
 
 
 def _profile_mag_sigma(mp) -> float:
