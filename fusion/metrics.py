@@ -370,7 +370,7 @@ def summary_rows(s: dict) -> list[tuple[str, str]]:
             ("bias sigma floor", f"{s['observability']['bias_sigma_floor_deg_h']:.2f} deg/h (ARW / sqrt(T))"),
             ("observability", s["observability"]["note"])]
     for m in s.get("model") or []:
-        from fusion.estimators.setup import ModelNumber
+        from fusion.estimators.model_number import ModelNumber
         rows.append((f"  {m['name']}", ModelNumber(**m).text()))
     rows += calibration_rows(s)
     acc = s.get("accuracy")

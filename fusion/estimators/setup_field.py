@@ -1,0 +1,142 @@
+"""The reference field on the ground for ``fusion.estimators.setup``: the constant local field measured in the
+log (``noise_id.local_field``), whether a profile magnetometer's log departs from IGRF (a profile describes
+the sensor, not the building it is carried through), and the heading reference's sigma (how far north may
+be off: the local field's declination is not measurable). Each number comes back as a ``ModelNumber`` row
+with its source."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fusion.estimators import noise_id
+from fusion.estimators.base import EstimatorConfig
+from fusion.estimators.model_number import ModelNumber
+from fusion.types import Measurements
+
+
+def widen_heading_reference(rows: list, over: dict, ref_field, err_T: float) -> None:
+    """The heading reference's sigma (``local_field_rows``) at least what the field's measured variation along
+    the path, ``err_T``, would turn north by: the building's field across the vertical plane (the part no
+    sensor here measures) is taken as large as the larger of its two measured parts, its departure in the
+    vertical plane and its variation along the path. Measured on the simulated walk: with the vertical
+    plane alone, seed 5 (60 s) put north 8.1 deg off against a 1.9 deg sigma (the building's mean field
+    happened to lie nearly across that plane)."""
+    b_h = math.hypot(ref_field[0], ref_field[1])
+    if not b_h > 0:
+        return
+    sig = err_T / math.sqrt(2.0) / b_h
+    if sig <= over.get("heading_reference_sigma_rad", 0.0):
+        return
+    over["heading_reference_sigma_rad"] = sig
+    for i, r in enumerate(rows):
+        if r.name == "heading_reference_sigma":
+            rows[i] = ModelNumber(r.name, math.degrees(sig), r.unit, f"estimated from this log: the field varies "
+                                  f"along the path by {err_T * 1e6:.1f} uT beyond the white noise (more than its "
+                                  f"departure from IGRF-14 in its vertical plane); as much across that plane would "
+                                  f"turn north by this (not measurable: added to the attitude covariance about the "
+                                  f"vertical)")
+
+
+def profile_mag_sigma(mp) -> float:
+    """A magnetometer profile's per-sample sigma (T): white noise and its LSB's quantisation."""
+    return max(math.sqrt(mp.noise_sigma_T**2 + (mp.lsb_T**2 / 12.0 if mp.quantize else 0.0)), 1e-9)
+
+
+# a profile magnetometer on the ground keeps IGRF as its reference unless the log's |B| departs from
+# IGRF's by more than this (a calibrated magnetometer's residual scale error: ~1-2 %; the warning in
+# local_field_rows uses the same 5 %) ...
+FIELD_DEPARTURE_FRACTION = 0.05
+
+
+def field_departs_from_igrf(meas: Measurements, frame: str, finite: np.ndarray, white_T: float):
+    """Why the log's field is not IGRF's for a profile magnetometer, or None: its |B| spread about IGRF's
+    beyond the white noise (noise_id.field_model_error_T: a spatially varying building field; a global
+    scale is not counted) or its median |B| off IGRF's by more than FIELD_DEPARTURE_FRACTION (a uniform one)."""
+    if finite.sum() < 10:
+        return None
+    b_model = model_field(meas, frame, finite)
+    err = noise_id.field_model_error_T(meas.b_body_T[finite], b_model, white_T)
+    ratio = float(np.median(np.linalg.norm(meas.b_body_T[finite], axis=1) / np.linalg.norm(b_model, axis=1)))
+    why = []
+    if err > 0.0:
+        why.append(f"|B| varies about IGRF's by {err * 1e9:.0f} nT beyond {white_T * 1e9:.0f} nT of white noise")
+    if abs(ratio - 1.0) > FIELD_DEPARTURE_FRACTION:
+        why.append(f"median |B| {100.0 * (ratio - 1.0):+.1f} % off IGRF's")
+    return "; ".join(why) or None
+
+
+def model_field(meas: Measurements, frame: str, finite: np.ndarray) -> np.ndarray:
+    from fusion import field
+    return field.reference_field_T(meas, frame, meas.mag_t_ns[finite])
+
+
+def local_field_rows(meas: Measurements, frame: str, declination_deg, use_gravity: bool, kf_dt_s: float):
+    """(ref_field_T tuple, ModelNumber rows, warnings): the constant local field (noise_id.local_field)."""
+    from fusion.estimators import problem
+    finite = np.all(np.isfinite(meas.b_body_T), axis=1)
+    t, b = meas.mag_t_ns[finite], meas.b_body_T[finite]
+    b_igrf = model_field(meas, frame, finite)
+    if declination_deg is not None:
+        b_igrf = problem.with_declination(b_igrf, frame, declination_deg)
+    dip = None
+    if meas.accel_body_m_s2 is not None and use_gravity:
+        g = problem.local_gravity_m_s2(meas)
+        ok = np.all(np.isfinite(meas.omega_body_rad_s), axis=1)
+        d = problem.measured_dip_deg(meas.gyro_t_ns[ok], meas.omega_body_rad_s[ok], meas.accel_body_m_s2[ok], t, b, g,
+                                   EstimatorConfig(frame=frame))
+        if d is not None:
+            dip = (d[0], d[2], d[1])
+    igrf_dip = float(np.median(problem._dip_of(b_igrf, frame)))
+    warns = []
+    if dip is not None and abs(dip[0] - igrf_dip) > problem.DIP_TOLERANCE_DEG:
+        # a building moves the dip by a few degrees (BROAD +1.3, a phone indoors -3); tens of degrees are
+        # magnetometer axes that are not the accelerometer's (a mount rotation): that dip is not adopted
+        warns += problem.dip_warnings(meas.source or "measurements", dip[0], b_igrf, frame)
+        dip_rejected, dip = dip[0], None
+    else:
+        dip_rejected = None
+    # the field's disturbance is spatial, shared by neighbouring samples: the medians' sigmas count one
+    # independent sample per keyframe interval, not per sample
+    n_eff = max(2, int(min(len(t), (int(t[-1]) - int(t[0])) * 1e-9 / kf_dt_s)))
+    lf = noise_id.local_field(b, None if dip is None else (dip[0], dip[1] * math.sqrt(dip[2] / min(dip[2], n_eff)),
+                                                           dip[2]), b_igrf, frame, n_eff=n_eff)
+    igrf_mag = float(np.median(np.linalg.norm(b_igrf, axis=1)))
+    decl_src = f"declination {declination_deg:g} deg as given" if declination_deg is not None else "IGRF-14's declination"
+    rows = [ModelNumber("reference_field", lf.b_ref_T, "T", f"local field estimated from this log ({frame}); "
+                        f"{decl_src}")]
+    rows.append(ModelNumber("field_magnitude", lf.magnitude_T * 1e6, "uT", f"estimated from this log (median |B|, "
+                            f"{lf.samples} samples; IGRF-14 {igrf_mag * 1e6:.1f} uT)", lf.magnitude_sigma_T * 1e6))
+    if lf.dip_deg is not None:
+        rows.append(ModelNumber("field_dip", lf.dip_deg, "deg", f"estimated from this log against gravity ({dip[2]} "
+                                f"low-dynamics samples; IGRF-14 {igrf_dip:.1f} deg)", lf.dip_sigma_deg))
+    else:
+        why = ("the dip measured against gravity, {:.1f} deg, is more than {:g} deg from it: not adopted".format(
+               dip_rejected, problem.DIP_TOLERANCE_DEG) if dip_rejected is not None
+               else "no accelerometer to measure it against gravity")
+        rows.append(ModelNumber("field_dip", igrf_dip, "deg", f"IGRF-14 ({why})"))
+    if abs(lf.magnitude_T / igrf_mag - 1.0) > 0.05 or (lf.dip_deg is not None and abs(lf.dip_deg - igrf_dip) > 2.0):
+        warns.append(f"{meas.source}: the local field ({lf.magnitude_T * 1e6:.1f} uT"
+                     + (f", dip {lf.dip_deg:.1f} deg" if lf.dip_deg is not None else "")
+                     + f") is not IGRF-14's ({igrf_mag * 1e6:.1f} uT, dip {igrf_dip:.1f} deg): the local field is the "
+                       f"reference (a building or vehicle field)")
+    # the heading reference: the local field's declination cannot be measured (gyro, magnetometer and
+    # gravity see the field's direction against the body, not against north), so IGRF's is used. The
+    # measured departure from IGRF lies in the vertical plane of the field (magnitude and dip); a departure
+    # as large across that plane, the unmeasured part, would turn north by |dB| / sqrt(2) / B_h. With a
+    # declination given by the user the frame is the user's: no such uncertainty.
+    heading_sigma = 0.0
+    if declination_deg is None:
+        b_igrf_med = np.median(b_igrf, axis=0)
+        b_h = math.hypot(lf.b_ref_T[0], lf.b_ref_T[1])
+        if b_h > 0:
+            heading_sigma = float(np.linalg.norm(np.asarray(lf.b_ref_T) - b_igrf_med)) / math.sqrt(2.0) / b_h
+        rows.append(ModelNumber("heading_reference_sigma", math.degrees(heading_sigma), "deg",
+                                "estimated from this log: the local field departs from IGRF-14 by "
+                                f"{np.linalg.norm(np.asarray(lf.b_ref_T) - b_igrf_med) * 1e6:.1f} uT in its vertical "
+                                "plane; as much across it would turn north by this (not measurable: added to the "
+                                "attitude covariance about the vertical)"))
+    spread_T = 0.0
+    if dip is not None:                 # per-sample robust spread of the dip (the median's sigma x sqrt(n))
+        spread_T = lf.magnitude_T * math.radians(d[2] * math.sqrt(d[1]) / 1.2533)
+    return lf.b_ref_T, rows, warns, spread_T, heading_sigma
