@@ -167,10 +167,14 @@ class IncrementalGraph:
                 pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
                 graph.push_back(g)
                 remove += self.built[k][1]
-            idx = self.solver.update(graph, gtsam.Values(), remove).getNewFactorsIndices()
+            # one update swaps the stale intervals and relinearises what the previous solve moved (the delta
+            # ``best`` was read from): both re-eliminate the whole chain (removed factors lie all along it),
+            # so doing them in one update instead of two saves a full elimination per pass (~0.3 s an hour)
+            idx = self.solver.update(graph, gtsam.Values(), remove, force_relinearize=True).getNewFactorsIndices()
             for k, b, i0, i1 in pending:
                 self.built[k] = (b, [int(i) for i in idx[i0:i1]])
-            self.solver.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+        # what the last swap moved, relinearised (nothing re-eliminated when no variable passed its threshold)
+        self.solver.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
         p.counts.clear()
         p.counts.update(counts)
         return passes
