@@ -45,6 +45,7 @@ class IncrementalGraph:
         self.b_hat = np.zeros(3)
         self.latency_s: list[float] = []
         self.P_cur = None            # newest attitude covariance (reference axes), for the innovation gate
+        self.P_pred = None           # P_cur grown by the ARW over the intervals added since the last update
         self.filt_k: list[int] = []
         self.filt_R: list[np.ndarray] = []
         self.filt_b: list[np.ndarray] = []
@@ -92,6 +93,7 @@ class IncrementalGraph:
         self.filt_R.append(Rm)
         self.filt_b.append(self.b_hat)
         self.P_cur = cov_body_to_ref(Rm, np.asarray(P))
+        self.P_pred = self.P_cur          # the gate's prediction grows from here (``step``)
         self.filt_P.append(self.P_cur)
         self.filt_Pb.append(np.asarray(Pb))
 
@@ -100,9 +102,10 @@ class IncrementalGraph:
         if self.config.innovation_gate and self.P_cur is not None:
             # the prediction of R(k+1) (gyro from the current estimate) and its covariance, grown by the
             # ARW over the interval, for the magnetometer's innovation gate
+            # (grown from the last update over every interval since: keyframes_per_update > 1 predicts several)
             dt = self.prob.t_s(k + 1) - self.prob.t_s(k)
-            P = self.P_cur + np.eye(3) * self.config.gyro_noise_density_rad_s_sqrt_hz ** 2 * dt
-            self.builder.predicted = (self.R_cur.matrix(), P)     # the builder composes the interval's gyro
+            self.P_pred = self.P_pred + np.eye(3) * self.config.gyro_noise_density_rad_s_sqrt_hz ** 2 * dt
+            self.builder.predicted = (self.R_cur.matrix(), self.P_pred)   # the builder composes the interval's gyro
         g, dR = self.builder.interval(k, self.b_hat)
         if self.built is not None and self.config.gyro_calibration:
             self.built_calib[k] = self.builder.calib_hat.copy()
