@@ -4,6 +4,16 @@ with its marginals. Graph and key scheme: fusion/estimators/graph.py.
 
 Cost: GTSAM 4.3's iSAM2 update cost grows with the number of keyframes (BayesTree destructor,
 GTSAM_NOTES); keyframes every second (not every magnetometer epoch) keep one hour at 3,600 keyframes.
+Why the solve costs several times the batch's on the same graph (measured on a simulated orbit hour,
+issue #17): the ~3,600 incremental updates, not the final smoothing. Each update re-eliminates only the
+top clique, but the temporary Bayes tree it builds is destroyed by a breadth-first walk over every clique
+below it (PR #1441), i.e. the whole history: the update's CPU grows from ~0.15 ms at the start of the hour
+to ~1 ms at its end (O(N) per update, O(N^2) per log; 3-4 s an hour), where one batch LM iteration is one
+elimination. Relinearisation (every ``relinearize_skip`` updates) and the newest state's marginals are
+~0.4 s each. Fewer updates (``keyframes_per_update`` 5) cut the estimator's CPU 7.8 -> 4.8 s with the
+smoothed attitude within 0.002 deg, but the filtered estimate then exists every 5th keyframe only (and
+``fusion live`` updates every keyframe), so the default stays 1. The final re-build passes
+(``rebuild_about_smoothed_bias``) each re-eliminate the whole chain once.
 Single keys are read with ``calculateEstimateRot3`` / ``calculateEstimateVector`` (10-25 us), never the
 whole ``calculateEstimate()`` inside the loop.
 """
