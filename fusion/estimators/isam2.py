@@ -172,14 +172,15 @@ class IncrementalGraph:
             if len(stale) == 0:
                 break
             graph, remove, pending = gtsam.NonlinearFactorGraph(), [], []
-            for i in stale:
-                k = int(ks[i])
-                g, _ = self.builder.rebuild_interval(k, b_s[i])
-                if self.config.gyro_calibration:
-                    self.built_calib[k] = self.builder.calib_hat.copy()
-                pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
-                graph.push_back(g)
-                remove += self.built[k][1]
+            with timing.phase("build"):       # the factors (Python, ~0.2 ms an interval), not the solver's time
+                for i in stale:
+                    k = int(ks[i])
+                    g, _ = self.builder.rebuild_interval(k, b_s[i])
+                    if self.config.gyro_calibration:
+                        self.built_calib[k] = self.builder.calib_hat.copy()
+                    pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
+                    graph.push_back(g)
+                    remove += self.built[k][1]
             # one update swaps the stale intervals and relinearises what the previous solve moved (the delta
             # ``best`` was read from): both re-eliminate the whole chain (removed factors lie all along it),
             # so doing them in one update instead of two saves a full elimination per pass (~0.3 s an hour)
