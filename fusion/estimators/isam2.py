@@ -4,6 +4,16 @@ with its marginals. Graph and key scheme: fusion/estimators/graph.py.
 
 Cost: GTSAM 4.3's iSAM2 update cost grows with the number of keyframes (BayesTree destructor,
 GTSAM_NOTES); keyframes every second (not every magnetometer epoch) keep one hour at 3,600 keyframes.
+Why the solve costs several times the batch's on the same graph (measured on a simulated orbit hour,
+issue #17): the ~3,600 incremental updates, not the final smoothing. Each update re-eliminates only the
+top clique, but the temporary Bayes tree it builds is destroyed by a breadth-first walk over every clique
+below it (PR #1441), i.e. the whole history: the update's CPU grows from ~0.15 ms at the start of the hour
+to ~1 ms at its end (O(N) per update, O(N^2) per log; 3-4 s an hour), where one batch LM iteration is one
+elimination. Relinearisation (every ``relinearize_skip`` updates) and the newest state's marginals are
+~0.4 s each. Fewer updates (``keyframes_per_update`` 5) cut the estimator's CPU 7.8 -> 4.8 s with the
+smoothed attitude within 0.002 deg, but the filtered estimate then exists every 5th keyframe only (and
+``fusion live`` updates every keyframe), so the default stays 1. The final re-build passes
+(``rebuild_about_smoothed_bias``) each re-eliminate the whole chain once.
 Single keys are read with ``calculateEstimateRot3`` / ``calculateEstimateVector`` (10-25 us), never the
 whole ``calculateEstimate()`` inside the loop.
 """
@@ -45,6 +55,7 @@ class IncrementalGraph:
         self.b_hat = np.zeros(3)
         self.latency_s: list[float] = []
         self.P_cur = None            # newest attitude covariance (reference axes), for the innovation gate
+        self.P_pred = None           # P_cur grown by the ARW over the intervals added since the last update
         self.filt_k: list[int] = []
         self.filt_R: list[np.ndarray] = []
         self.filt_b: list[np.ndarray] = []
@@ -92,6 +103,7 @@ class IncrementalGraph:
         self.filt_R.append(Rm)
         self.filt_b.append(self.b_hat)
         self.P_cur = cov_body_to_ref(Rm, np.asarray(P))
+        self.P_pred = self.P_cur          # the gate's prediction grows from here (``step``)
         self.filt_P.append(self.P_cur)
         self.filt_Pb.append(np.asarray(Pb))
 
@@ -100,9 +112,10 @@ class IncrementalGraph:
         if self.config.innovation_gate and self.P_cur is not None:
             # the prediction of R(k+1) (gyro from the current estimate) and its covariance, grown by the
             # ARW over the interval, for the magnetometer's innovation gate
+            # (grown from the last update over every interval since: keyframes_per_update > 1 predicts several)
             dt = self.prob.t_s(k + 1) - self.prob.t_s(k)
-            P = self.P_cur + np.eye(3) * self.config.gyro_noise_density_rad_s_sqrt_hz ** 2 * dt
-            self.builder.predicted = (self.R_cur.matrix(), P)     # the builder composes the interval's gyro
+            self.P_pred = self.P_pred + np.eye(3) * self.config.gyro_noise_density_rad_s_sqrt_hz ** 2 * dt
+            self.builder.predicted = (self.R_cur.matrix(), self.P_pred)   # the builder composes the interval's gyro
         g, dR = self.builder.interval(k, self.b_hat)
         if self.built is not None and self.config.gyro_calibration:
             self.built_calib[k] = self.builder.calib_hat.copy()
@@ -159,18 +172,23 @@ class IncrementalGraph:
             if len(stale) == 0:
                 break
             graph, remove, pending = gtsam.NonlinearFactorGraph(), [], []
-            for i in stale:
-                k = int(ks[i])
-                g, _ = self.builder.rebuild_interval(k, b_s[i])
-                if self.config.gyro_calibration:
-                    self.built_calib[k] = self.builder.calib_hat.copy()
-                pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
-                graph.push_back(g)
-                remove += self.built[k][1]
-            idx = self.solver.update(graph, gtsam.Values(), remove).getNewFactorsIndices()
+            with timing.phase("build"):       # the factors (Python, ~0.2 ms an interval), not the solver's time
+                for i in stale:
+                    k = int(ks[i])
+                    g, _ = self.builder.rebuild_interval(k, b_s[i])
+                    if self.config.gyro_calibration:
+                        self.built_calib[k] = self.builder.calib_hat.copy()
+                    pending.append((k, b_s[i], int(graph.size()), int(graph.size() + g.size())))
+                    graph.push_back(g)
+                    remove += self.built[k][1]
+            # one update swaps the stale intervals and relinearises what the previous solve moved (the delta
+            # ``best`` was read from): both re-eliminate the whole chain (removed factors lie all along it),
+            # so doing them in one update instead of two saves a full elimination per pass (~0.3 s an hour)
+            idx = self.solver.update(graph, gtsam.Values(), remove, force_relinearize=True).getNewFactorsIndices()
             for k, b, i0, i1 in pending:
                 self.built[k] = (b, [int(i) for i in idx[i0:i1]])
-            self.solver.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+        # what the last swap moved, relinearised (nothing re-eliminated when no variable passed its threshold)
+        self.solver.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
         p.counts.clear()
         p.counts.update(counts)
         return passes
