@@ -70,7 +70,8 @@ class Series:
     log_time_ns: np.ndarray        # (n,) int64
     payloads: object               # n payloads: Payloads (bytes in blocks) or EncodedTopic (encoded per chunk)
     publish_time_ns: Optional[np.ndarray] = None
-    sequence: Optional[np.ndarray] = None
+    sequence: Optional[np.ndarray] = None      # None: sequence_start + the row (our topics: no array)
+    sequence_start: int = 0
 
 
 class McapFile:
@@ -134,9 +135,8 @@ class McapFile:
         if key not in self._channel_ids:          # the same topic again (a streamed flush): same channel
             self._channel_ids[key] = self.register_channel(topic, S.MESSAGE_ENCODING, self.our_schema(schema_name))
         channel_id = self._channel_ids[key]
-        seq = np.arange(len(payloads)) + self._counts.get(channel_id, 0) \
-            + sum(len(x.log_time_ns) for x in self.series if x.channel_id == channel_id)
-        self.series.append(Series(channel_id, stamp_ns, payloads, sequence=seq))
+        seq0 = self._counts.get(channel_id, 0) + sum(len(x.log_time_ns) for x in self.series if x.channel_id == channel_id)
+        self.series.append(Series(channel_id, stamp_ns, payloads, sequence_start=int(seq0)))
 
     def add_metadata(self, name: str, values: dict) -> None:
         self.metadata.append((name, dict(values)))
@@ -251,96 +251,153 @@ class McapFile:
         Each chunk's records are assembled in one uint8 buffer: its 31-byte message heads, then each
         series' payloads in it (encoded for that chunk, or copied from the input's payload blocks),
         row by row through strided views (``logs.payloads.scatter_rows``): no Python object per
-        message, and no payload bytes of a whole encoded topic at once."""
+        message, and no payload bytes of a whole encoded topic at once.
+
+        The interleaving itself is made a time window at a time (``_windows``, ~2^17 messages each) when
+        every series is in time order, as ours are: a whole hour's merge (times, order, sizes, offsets:
+        ~45 bytes a message, ~50 MiB for a fused hour) was the largest transient of the write (issue #17).
+        Messages of a window that do not fill a chunk are carried into the next one, so the chunks, their
+        cut points and the message order are exactly those of one merge over everything (a stable sort:
+        within a window the rows of each series are consecutive, so its stable sort is the global one)."""
         series = [s for s in self.series if len(s.log_time_ns)]
         if not series:
             return [], {}, 0, 0, 0
         for s in series:
             if len(s.payloads) != len(s.log_time_ns):
                 raise ValueError(f"channel {s.channel_id}: {len(s.payloads)} payloads for {len(s.log_time_ns)} times")
-        n_per = np.array([len(s.log_time_ns) for s in series], dtype=np.int64)
-        first_row = np.concatenate([[0], np.cumsum(n_per)[:-1]])
-        t = np.concatenate([s.log_time_ns for s in series])
-        if t.min() < 0:
-            raise ConfigError(f"MCAP log_time: expected ns since the epoch >= 0, got {int(t.min())}")
-        order = np.argsort(t, kind="stable")
-        n = len(t)
-        t_sorted = t[order]
-        del t
-        series_of = np.repeat(np.arange(len(series), dtype=np.int32), n_per)[order]
-        sizes = np.concatenate([np.full(len(s.payloads), s.payloads.size, dtype=np.int64)
-                                if isinstance(s.payloads, EncodedTopic) else s.payloads.sizes()
-                                for s in series])[order]
-        end_in_stream = np.cumsum(MESSAGE_HEAD.itemsize + sizes)
+        t_lo = min(int(s.log_time_ns.min()) for s in series)
+        if t_lo < 0:
+            raise ConfigError(f"MCAP log_time: expected ns since the epoch >= 0, got {t_lo}")
+        t_hi = max(int(s.log_time_ns.max()) for s in series)
+        n = sum(len(s.log_time_ns) for s in series)
         channel_ids = np.array([s.channel_id for s in series], dtype=np.int64)
-        # input payload blocks: each row's block (numbered over all series) and offset in it
+        # input payload blocks: each row's block (numbered over all series), offset in it and size
         buffers: list = []
-        block_of_row, offset_of_row = {}, {}
+        block_of_row, offset_of_row, size_of_row = {}, {}, {}
         for j, s in enumerate(series):
             if isinstance(s.payloads, Payloads):
                 blocks = s.payloads.blocks()
                 block_of_row[j] = np.concatenate([np.full(len(b[2]), len(buffers) + k, dtype=np.int64)
                                                   for k, b in enumerate(blocks)])
                 offset_of_row[j] = np.concatenate([b[1] for b in blocks])
+                size_of_row[j] = s.payloads.sizes()
                 buffers += [b[0] for b in blocks]
         w = MESSAGE_HEAD.itemsize
         chunk_indexes = []
-        i0 = 0
-        while i0 < n:
-            start0 = int(end_in_stream[i0 - 1]) if i0 else 0
-            i1 = int(np.searchsorted(end_in_stream, start0 + CHUNK_SIZE_BYTES, side="right"))
-            i1 = max(i1, i0 + 1)
-            size = sizes[i0:i1]
-            offsets_in_chunk = end_in_stream[i0:i1] - (w + size) - start0
-            sid = series_of[i0:i1]
-            row = order[i0:i1] - first_row[sid]
-            t_chunk = t_sorted[i0:i1]
-            ch_chunk = channel_ids[sid]
-            head = np.zeros(i1 - i0, dtype=MESSAGE_HEAD)
-            head["opcode"] = Opcode.MESSAGE
-            head["length"] = 22 + size
-            head["channel_id"] = ch_chunk
-            head["log_time"] = t_chunk
-            records = np.empty(int(end_in_stream[i1 - 1]) - start0, dtype=np.uint8)
-            for j in np.unique(sid).tolist():
-                sel = np.nonzero(sid == j)[0]
-                s, r = series[j], row[sel]
-                head["sequence"][sel] = r if s.sequence is None else s.sequence[r]
-                head["publish_time"][sel] = (s.log_time_ns if s.publish_time_ns is None else s.publish_time_ns)[r]
-                if isinstance(s.payloads, EncodedTopic):
-                    scatter_rows(records, offsets_in_chunk[sel] + w, s.payloads.rows(r))
-                    continue
-                blk, src, length = block_of_row[j][r], offset_of_row[j][r], size[sel]
-                groups, inverse = np.unique(blk * (int(length.max()) + 1) + length, return_inverse=True)
-                for g in range(len(groups)):
-                    in_group = np.nonzero(inverse == g)[0]
-                    scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
-                                   rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
-            scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(i1 - i0, w))
-            compressed = zstandard.compress(records, level=ZSTD_LEVEL)   # one-shot: no compressor shared by threads
-            chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
-                          message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
-                          uncompressed_size=len(records))
-            chunk_bytes = record_bytes(chunk)
-            chunk_start = self._write(chunk_bytes)
-            index_offsets = {}
-            index_start = self._pos
-            for cid in np.unique(ch_chunk).tolist():
-                sel = ch_chunk == cid
-                entries = np.zeros(int(sel.sum()), dtype=_INDEX_ENTRY)
-                entries["log_time"] = t_chunk[sel]
-                entries["offset"] = offsets_in_chunk[sel]
-                body = entries.tobytes()
-                index_offsets[cid] = self._write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid,
-                                                             len(body)) + body)
-            chunk_indexes.append(ChunkIndex(message_start_time=chunk.message_start_time,
-                                            message_end_time=chunk.message_end_time, chunk_start_offset=chunk_start,
-                                            chunk_length=len(chunk_bytes), message_index_offsets=index_offsets,
-                                            message_index_length=self._pos - index_start, compression="zstd",
-                                            compressed_size=len(compressed), uncompressed_size=len(records)))
-            i0 = i1
+        windows = _windows([s.log_time_ns for s in series])
+        # carried over from the window before: (times, series, rows) of messages not yet in a chunk
+        carry = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64))
+        for k, (lo, hi) in enumerate(windows):
+            last = k == len(windows) - 1
+            parts = [(s.log_time_ns[a:b], np.full(b - a, j, dtype=np.int32), np.arange(a, b, dtype=np.int64))
+                     for j, (s, a, b) in enumerate(zip(series, lo, hi)) if b > a]
+            if parts:
+                t_new = np.concatenate([p[0] for p in parts])
+                order = np.argsort(t_new, kind="stable")
+                t_win = np.concatenate([carry[0], t_new[order]])
+                sid_win = np.concatenate([carry[1], np.concatenate([p[1] for p in parts])[order]])
+                row_win = np.concatenate([carry[2], np.concatenate([p[2] for p in parts])[order]])
+                del t_new, order, parts
+            else:
+                t_win, sid_win, row_win = carry
+            if not len(t_win):
+                continue
+            sizes = np.empty(len(t_win), dtype=np.int64)
+            for j in np.unique(sid_win).tolist():
+                sel = sid_win == j
+                s = series[j]
+                sizes[sel] = s.payloads.size if isinstance(s.payloads, EncodedTopic) else size_of_row[j][row_win[sel]]
+            end_in_window = np.cumsum(w + sizes)      # the window starts where a chunk starts
+            m = len(t_win)
+            i0 = 0
+            while i0 < m:
+                start0 = int(end_in_window[i0 - 1]) if i0 else 0
+                i1 = int(np.searchsorted(end_in_window, start0 + CHUNK_SIZE_BYTES, side="right"))
+                i1 = max(i1, i0 + 1)
+                if i1 >= m and not last:               # the next window's messages may still fit: carry
+                    break
+                chunk_indexes.append(self._write_chunk(series, t_win[i0:i1], sid_win[i0:i1], row_win[i0:i1],
+                                                       sizes[i0:i1], channel_ids, buffers, block_of_row,
+                                                       offset_of_row))
+                i0 = i1
+            carry = (t_win[i0:], sid_win[i0:], row_win[i0:])
         counts: dict = {}
         for s in series:
             counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)
-        return chunk_indexes, dict(sorted(counts.items())), int(t_sorted[0]), int(t_sorted[-1]), n
+        return chunk_indexes, dict(sorted(counts.items())), t_lo, t_hi, n
 
+    def _write_chunk(self, series, t_chunk, sid, row, size, channel_ids, buffers, block_of_row, offset_of_row):
+        """One chunk of the messages (times, series, rows, payload sizes) in file order, and its MessageIndex
+        records; returns its ChunkIndex."""
+        w = MESSAGE_HEAD.itemsize
+        k = len(t_chunk)
+        end = np.cumsum(w + size)
+        offsets_in_chunk = end - (w + size)
+        ch_chunk = channel_ids[sid]
+        head = np.zeros(k, dtype=MESSAGE_HEAD)
+        head["opcode"] = Opcode.MESSAGE
+        head["length"] = 22 + size
+        head["channel_id"] = ch_chunk
+        head["log_time"] = t_chunk
+        records = np.empty(int(end[-1]), dtype=np.uint8)
+        for j in np.unique(sid).tolist():
+            sel = np.nonzero(sid == j)[0]
+            s, r = series[j], row[sel]
+            head["sequence"][sel] = s.sequence_start + r if s.sequence is None else s.sequence[r]
+            head["publish_time"][sel] = (s.log_time_ns if s.publish_time_ns is None else s.publish_time_ns)[r]
+            if isinstance(s.payloads, EncodedTopic):
+                scatter_rows(records, offsets_in_chunk[sel] + w, s.payloads.rows(r))
+                continue
+            blk, src, length = block_of_row[j][r], offset_of_row[j][r], size[sel]
+            groups, inverse = np.unique(blk * (int(length.max()) + 1) + length, return_inverse=True)
+            for g in range(len(groups)):
+                in_group = np.nonzero(inverse == g)[0]
+                scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
+                             rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
+        scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(k, w))
+        compressed = zstandard.compress(records, level=ZSTD_LEVEL)   # one-shot: no compressor shared by threads
+        chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
+                      message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
+                      uncompressed_size=len(records))
+        chunk_bytes = record_bytes(chunk)
+        chunk_start = self._write(chunk_bytes)
+        del chunk
+        index_offsets = {}
+        index_start = self._pos
+        for cid in np.unique(ch_chunk).tolist():
+            sel = ch_chunk == cid
+            entries = np.zeros(int(sel.sum()), dtype=_INDEX_ENTRY)
+            entries["log_time"] = t_chunk[sel]
+            entries["offset"] = offsets_in_chunk[sel]
+            body = entries.tobytes()
+            index_offsets[cid] = self._write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid,
+                                                         len(body)) + body)
+        return ChunkIndex(message_start_time=int(t_chunk.min()), message_end_time=int(t_chunk.max()),
+                          chunk_start_offset=chunk_start, chunk_length=len(chunk_bytes),
+                          message_index_offsets=index_offsets, message_index_length=self._pos - index_start,
+                          compression="zstd", compressed_size=len(compressed), uncompressed_size=len(records))
+
+
+WINDOW_STRIDE = 1024          # a window boundary every ~WINDOW_STRIDE * WINDOW_POINTS messages (~2^17)
+WINDOW_POINTS = 128
+
+
+def _windows(times: list) -> list:
+    """Time windows over several series of log times, as (first rows, end rows) per series: consecutive,
+    covering every row once, each ~2^17 messages. One window over everything when a series is not in
+    time order (then only a merge of all of it is a stable sort)."""
+    whole = [([0] * len(times), [len(t) for t in times])]
+    if any(len(t) > 1 and bool(np.any(t[1:] < t[:-1])) for t in times):
+        return whole
+    sample = np.sort(np.concatenate([t[::WINDOW_STRIDE] for t in times]))
+    edges = np.unique(sample[WINDOW_POINTS::WINDOW_POINTS])
+    if not len(edges):
+        return whole
+    cuts = [np.searchsorted(t, edges, side="left") for t in times]     # (E,) row of each edge, per series
+    out = []
+    prev = [0] * len(times)
+    for e in range(len(edges) + 1):
+        nxt = [int(c[e]) if e < len(edges) else len(t) for c, t in zip(cuts, times)]
+        out.append((prev, nxt))
+        prev = nxt
+    return out
