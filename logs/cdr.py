@@ -156,6 +156,23 @@ def encode_rows(schema_name: str, stamp_ns: np.ndarray, frame_id: str, *, child_
     return arr.view(np.uint8).reshape(n, dtype.itemsize)
 
 
+class Derived:
+    """A field of ``EncodedTopic`` computed from the rows being encoded, ``fn(idx)`` -> one value a row of
+    ``idx`` (a slice or an index array): a quantity derived from the estimate (a reordered quaternion, a
+    sigma from a covariance) then exists for one chunk's rows at a time, not for the whole topic. ``fn``
+    must work row by row, so the bytes are those of the whole array encoded at once."""
+
+    __slots__ = ("fn",)
+
+    def __init__(self, fn):
+        self.fn = fn
+
+
+def derived_fields(fields: dict, idx=slice(None)) -> dict:
+    """``fields`` with every ``Derived`` value computed for rows ``idx``."""
+    return {name: value.fn(idx) if isinstance(value, Derived) else value for name, value in fields.items()}
+
+
 class EncodedTopic:
     """One topic's messages to encode, encoded a slice at a time (``rows``) as the writer needs them,
     so that a long topic never exists as payload bytes all at once. The arrays are referenced, not
@@ -169,10 +186,13 @@ class EncodedTopic:
         n = self.stamp_ns.shape[0]
         split_stamp(self.stamp_ns)                                    # the range check, on every stamp
         dtype = _encode_dtype(schema_name, frame_id, child_frame_id)
-        self._per_row, self._constant = {}, {}
+        self._per_row, self._constant, self._derived = {}, {}, {}
         for name, value in fields.items():
             if name not in dtype.names:
                 raise KeyError(f"{schema_name} has no field {name!r}; fields: {dtype.names}")
+            if isinstance(value, Derived):                            # computed a chunk at a time (rows)
+                self._derived[name] = value
+                continue
             value = np.asarray(value)
             if value.shape == (n,) + dtype.fields[name][0].shape:     # one value a message
                 self._per_row[name] = value
@@ -188,6 +208,7 @@ class EncodedTopic:
             idx = slice(int(idx[0]), int(idx[-1]) + 1)    # consecutive rows (the writer's chunks): views, not copies
         fields = {name: value[idx] for name, value in self._per_row.items()}
         fields.update(self._constant)
+        fields.update({name: value.fn(idx) for name, value in self._derived.items()})
         return encode_rows(self.schema_name, self.stamp_ns[idx], self.frame_id,
                            child_frame_id=self.child_frame_id, **fields)
 

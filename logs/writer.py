@@ -29,7 +29,7 @@ from fusion.errors import ConfigError, LogError
 from fusion.types import REFERENCE_FRAMES, Estimate, FusedExtras, Measurements
 
 from . import schemas as S
-from .cdr import encode
+from .cdr import Derived, derived_fields, encode
 from .mcap_file import McapFile, Series
 from .mcap_walk import scan_mcap
 
@@ -50,6 +50,23 @@ def _float_str(x: float) -> str:
 
 def _ros_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(q_wxyz, dtype=np.float64)[:, [1, 2, 3, 0]])
+
+
+def _ros_xyzw_rows(q_wxyz) -> Derived:
+    """``_ros_xyzw`` computed a chunk's rows at a time by the encoder (no (n, 4) copy of the topic)."""
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    return Derived(lambda idx: q[idx][:, [1, 2, 3, 0]])
+
+
+def _sigma_rows(cov_n33) -> Derived:
+    """The square roots of the diagonal of (n, 3, 3) covariances, a chunk's rows at a time (a negative
+    variance shows as NaN)."""
+    cov = np.asarray(cov_n33)
+
+    def fn(idx):
+        var = np.diagonal(cov[idx], axis1=1, axis2=2)
+        return np.sqrt(np.where(var >= 0.0, var, np.nan))
+    return Derived(fn)
 
 
 def _unknown_cov() -> np.ndarray:
@@ -205,7 +222,7 @@ def _fused_topics(out, frame: str, t_ns, q_ref_body_wxyz, gyro_bias_body_rad_s, 
     if dense is not None:
         t_att, q_att, cov_att, om = dense.t_ns, dense.q_ref_body_wxyz, dense.cov_att_rad2, dense.omega_body_rad_s
     ka = len(t_att)
-    q_xyzw = _ros_xyzw(np.asarray(q_att))
+    q_xyzw = _ros_xyzw_rows(q_att)       # encoded a chunk at a time: the estimate's arrays are all that is held
     omega = om if om is not None else np.zeros(3)          # broadcast over the rows by the encoder
     out.topic(S.TOPIC_FUSED_IMU, S.IMU, t_att, frame,
               orientation=q_xyzw, orientation_covariance=np.asarray(cov_att).reshape(ka, 9),
@@ -215,9 +232,8 @@ def _fused_topics(out, frame: str, t_ns, q_ref_body_wxyz, gyro_bias_body_rad_s, 
     var = np.diagonal(np.asarray(cov_bias_rad2_s2), axis1=1, axis2=2)
     sigma = np.sqrt(np.where(var >= 0.0, var, np.nan))      # a negative variance shows as NaN
     out.topic(S.TOPIC_FUSED_BIAS_SIGMA, S.VECTOR3_STAMPED, t_ns, S.BODY_FRAME_ID, vector=sigma)
-    var_att = np.diagonal(np.asarray(cov_att).reshape(ka, 3, 3), axis1=1, axis2=2)
     out.topic(S.TOPIC_FUSED_ATT_SIGMA, S.VECTOR3_STAMPED, t_att, frame,          # for a Plot panel (the layout)
-              vector=np.sqrt(np.where(var_att >= 0.0, var_att, np.nan)))
+              vector=_sigma_rows(np.asarray(cov_att).reshape(ka, 3, 3)))
     out.topic(S.TOPIC_TF, S.TF_MESSAGE, t_att, frame, child_frame_id=S.BODY_FRAME_ID, rotation=q_xyzw)
     if extras is not None:
         _extra_topics(out, frame, extras, truth_bias)
@@ -231,7 +247,7 @@ def _extra_topics(out, frame: str, x: FusedExtras, truth_bias: bool) -> None:
                   norm_tesla=norm, normalized=norm / x.mag_sigma_T if x.mag_sigma_T > 0 else np.full(len(r), np.nan))
     if x.truth_t_ns is not None:
         out.topic(S.TOPIC_TF, S.TF_MESSAGE, x.truth_t_ns, frame, child_frame_id=S.TRUTH_BODY_FRAME_ID,
-                  rotation=_ros_xyzw(x.truth_q_ref_body_wxyz))
+                  rotation=_ros_xyzw_rows(x.truth_q_ref_body_wxyz))
     if x.error_t_ns is not None:
         e = np.asarray(x.error_rotvec_ref_rad, dtype=np.float64)
         angle = np.linalg.norm(e, axis=1)
@@ -250,7 +266,7 @@ class _Messages:
 
     def topic(self, topic: str, schema_name: str, stamp_ns, frame_id: str, **fields) -> None:
         stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
-        payloads = encode(schema_name, stamp_ns, frame_id, **fields)
+        payloads = encode(schema_name, stamp_ns, frame_id, **derived_fields(fields))
         self.items += [(topic, schema_name, int(t), p) for t, p in zip(stamp_ns.tolist(), payloads)]
 
 
