@@ -224,7 +224,8 @@ class McapFile:
             missing = sorted(set(raw.index) - known)
             if missing:
                 raise ValueError(f"raw chunk: expected its channels registered, got ids {missing} unknown")
-            chunk_start = self._write(raw.record)
+            record = raw.read_record()            # read from the input now: one chunk in memory at a time
+            chunk_start = self._write(record)
             index_start = self._pos
             index_offsets = {}
             for cid in sorted(raw.index):
@@ -238,7 +239,7 @@ class McapFile:
                 self._n_messages += len(log_time)
             self._chunk_indexes.append(ChunkIndex(
                 message_start_time=raw.message_start_time, message_end_time=raw.message_end_time,
-                chunk_start_offset=chunk_start, chunk_length=len(raw.record), message_index_offsets=index_offsets,
+                chunk_start_offset=chunk_start, chunk_length=len(record), message_index_offsets=index_offsets,
                 message_index_length=self._pos - index_start, compression=raw.compression,
                 compressed_size=raw.compressed_size, uncompressed_size=raw.uncompressed_size))
             self._t_min = raw.message_start_time if self._t_min is None else min(self._t_min, raw.message_start_time)

@@ -4,11 +4,14 @@ message. Walked by ``logs.mcap_walk``; read into arrays by ``logs.topics`` and `
 """
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 from mcap.records import Channel, Header, Schema
+
+from fusion.errors import LogError
 
 from . import schemas as S
 from .payloads import Payloads
@@ -99,13 +102,36 @@ class RawChunk:
     framing, the stamps) and are not in any ``ChannelData``; the MessageIndex entries are rebuilt from
     the walk, not copied from the file."""
 
-    record: bytes                       # the whole Chunk record: opcode, length, body
+    record: Optional[bytes]             # the whole Chunk record: opcode, length, body; None: read from source
     message_start_time: int
     message_end_time: int
     compression: str
     compressed_size: int
     uncompressed_size: int
     index: dict                         # channel id -> (log_time (k,) uint64, offset in the chunk (k,) uint64)
+    # where the record is in the input file, read again when it is copied (``read_record``): a copied
+    # input's chunks are then never all in memory at once (issue #17: ~20 MiB per hour of input log)
+    source: Optional[str] = None
+    start: int = 0
+    length: int = 0
+    crc32: int = 0                      # of the record bytes, when the input was scanned
+
+    def read_record(self) -> bytes:
+        """The record's bytes: kept ones, or read from ``source`` and checked against the scan's CRC (an
+        input that changed between scan and copy fails with one line, it is never copied half old, half new)."""
+        if self.record is not None:
+            return self.record
+        try:
+            with open(self.source, "rb") as fh:
+                fh.seek(self.start)
+                data = fh.read(self.length)
+        except OSError as exc:
+            raise LogError(f"{self.source}: expected the input log readable while it is copied, got {exc.strerror}") \
+                from exc
+        if len(data) != self.length or zlib.crc32(data) != self.crc32:
+            raise LogError(f"{self.source}: expected the input log unchanged while it is copied, got different "
+                           f"bytes at {self.start}")
+        return data
 
     def counts(self) -> dict:
         return {cid: len(t) for cid, (t, _) in self.index.items()}

@@ -346,7 +346,9 @@ def _raw_chunk(scan: McapScan, raw: dict, ids: list, bounds: list, order, log_ti
         sel = order[bounds[j]:bounds[j + 1]]
         index[cid] = (log_time[sel], offsets[sel].astype(np.uint64))
     buf, start, end = raw.pop("record")
-    scan.raw_chunks.append(RawChunk(record=bytes(buf[start:end]), index=index, **raw))
+    # not a copy of the record: its place in the input, read again when written (RawChunk.read_record)
+    scan.raw_chunks.append(RawChunk(record=None, index=index, source=scan.path, start=start, length=end - start,
+                                    crc32=zlib.crc32(buf[start:end]), **raw))
     return True
 
 
