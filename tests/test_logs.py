@@ -33,7 +33,7 @@ import logs.mcap_walk
 import logs.writer
 import logs.topics
 from fusion.errors import ConfigError, LogError, LogUnitsError
-from fusion.types import Estimate, GnssTrack, Measurements, Orbit, Site, Truth
+from fusion.types import Estimate, FusedExtras, GnssTrack, Measurements, Orbit, Site, Truth
 from logs import format_info, log_info, read_fused, read_log, write_fused, write_log
 from logs import cdr
 from logs import schemas as S
@@ -983,3 +983,67 @@ def test_info_reports_rates_gaps_and_nans(tmp_path, rng):
     assert "/imu" in text and "sensor_msgs/msg/Imu" in text and "\x1b" not in text
     assert math.isclose(info["units"]["gyro_p99_rad_s"], float(np.percentile(
         np.linalg.norm(gappy.omega_body_rad_s, axis=1), 99)))
+
+
+def test_windowed_interleave_writes_the_same_bytes_as_one_merge(tmp_path, rng, monkeypatch):
+    """The writer merges its series a time window at a time (logs.mcap_file._windows, issue #17). With tiny
+    windows (a boundary every ~15 messages: hundreds of windows, a chunk spanning many) the file must be the
+    same bytes as with one window over everything: chunk cut points, message order (ties: topic order) and
+    sequence numbers all unchanged. A fused input is copied, so series of copied payload blocks (the input's
+    walked chunks) are merged beside ours, and /tf carries two child frames at the same stamps (ties)."""
+    monkeypatch.setattr(logs.mcap_file, "CHUNK_SIZE_BYTES", 16 * 1024)
+    meas = make_measurements(rng, n_gyro=3000, n_mag=300)
+    write_log(tmp_path / "a.mcap", meas)
+    est = make_estimate(rng, k=300)
+    dense = Estimate(estimator="isam2", frame="eci", t_ns=meas.gyro_t_ns, q_ref_body_wxyz=_unit_quats(rng, 3000),
+                     gyro_bias_body_rad_s=np.zeros((3000, 3)), cov_att_rad2=np.tile(np.eye(3) * 1e-6, (3000, 1, 1)),
+                     cov_bias_rad2_s2=np.tile(np.eye(3) * 1e-9, (3000, 1, 1)), omega_body_rad_s=meas.omega_body_rad_s)
+    extras = FusedExtras(mag_t_ns=meas.mag_t_ns, mag_residual_body_T=rng.normal(size=(300, 3)) * 1e-7,
+                         mag_sigma_T=1e-7, truth_t_ns=est.t_ns, truth_q_ref_body_wxyz=_unit_quats(rng, 300))
+    write_fused(tmp_path / "f.mcap", est, copy_from=str(tmp_path / "a.mcap"), dense=dense, extras=extras)
+    windows = []
+    real = logs.mcap_file._windows
+    monkeypatch.setattr(logs.mcap_file, "_windows", lambda times: windows.append(real(times)) or windows[-1])
+    monkeypatch.setattr(logs.mcap_file, "WINDOW_STRIDE", 10**9)              # one window: the whole merge
+    write_fused(tmp_path / "one.mcap", est, copy_from=str(tmp_path / "f.mcap"), dense=dense, extras=extras)
+    monkeypatch.setattr(logs.mcap_file, "WINDOW_STRIDE", 3)
+    monkeypatch.setattr(logs.mcap_file, "WINDOW_POINTS", 5)
+    write_fused(tmp_path / "many.mcap", est, copy_from=str(tmp_path / "f.mcap"), dense=dense, extras=extras)
+    assert len(windows[0]) == 1 and len(windows[1]) > 100                   # both ways really ran
+    assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "many.mcap").read_bytes()
+    assert len(_chunk_records(tmp_path / "many.mcap")) > 20
+
+
+def test_windows_cover_every_row_once_and_fall_back_to_one_merge_when_unsorted(monkeypatch):
+    monkeypatch.setattr(logs.mcap_file, "WINDOW_STRIDE", 4)               # ~32 messages a window
+    monkeypatch.setattr(logs.mcap_file, "WINDOW_POINTS", 8)
+    times = [np.arange(0, 5000, 2, dtype=np.int64), np.arange(1, 3000, 7, dtype=np.int64), np.zeros(0, np.int64),
+             np.full(40, 2500, dtype=np.int64)]                           # ties across series, an empty one
+    wins = logs.mcap_file._windows(times)
+    assert len(wins) > 1
+    for j, t in enumerate(times):                                          # consecutive, covering, no overlap
+        assert wins[0][0][j] == 0 and wins[-1][1][j] == len(t)
+        assert all(wins[k][1][j] == wins[k + 1][0][j] for k in range(len(wins) - 1))
+    for k in range(len(wins) - 1):                                         # every time of a window < the next's
+        last = max((int(t[b - 1]) for t, a, b in zip(times, *wins[k]) if b > a), default=None)
+        first = min((int(t[a]) for t, a, b in zip(times, *wins[k + 1]) if b > a), default=None)
+        assert last is None or first is None or last < first
+    shuffled = [times[0][::-1].copy(), times[1]]
+    assert logs.mcap_file._windows(shuffled) == [([0, 0], [len(times[0]), len(times[1])])]
+
+
+def test_copy_of_an_input_that_changed_after_its_scan_fails_with_one_line(tmp_path, rng):
+    """The input's chunks are read again when copied (RawChunk.read_record): bytes that changed since the scan
+    (its CRC) fail with a LogError naming the input, instead of a file half old, half new."""
+    meas = make_measurements(rng, n_gyro=3000, n_mag=300)
+    write_log(tmp_path / "a.mcap", meas)
+    scan = scan_mcap(tmp_path / "a.mcap", keep_all=True, raw_chunks=True,
+                     raw_exclude_topics=logs.writer.FUSED_TOPICS + (S.TOPIC_TF,))
+    assert scan.raw_chunks and all(raw.record is None for raw in scan.raw_chunks)   # nothing held in memory
+    data = bytearray((tmp_path / "a.mcap").read_bytes())
+    data[scan.raw_chunks[0].start + 40] ^= 0xFF
+    (tmp_path / "a.mcap").write_bytes(bytes(data))
+    out = logs.mcap_file.McapFile(io.BytesIO())
+    logs.writer.copy_input(out, scan)
+    with pytest.raises(LogError, match="a.mcap: expected the input log unchanged while it is copied"):
+        out.finish()
