@@ -133,3 +133,57 @@ def test_batch_optimum_does_not_depend_on_the_filter_start(monkeypatch):
          * Rotation.from_quat(dead.q_ref_body_wxyz[:, [1, 2, 3, 0]])).magnitude()
     assert np.degrees(d.max()) < 1e-6
     assert np.degrees(np.abs(guided.gyro_bias_body_rad_s - dead.gyro_bias_body_rad_s).max()) * 3600 < 1e-3
+
+
+def _synthetic_hour(seconds: float = 3600.0):
+    """A fused output of ``seconds`` of a 100 Hz gyro: 1 Hz estimator epochs and an attitude row at every
+    gyro sample (what ``fusion run`` writes for an hour: /fusion/imu, /tf and sigma at 360,001 stamps)."""
+    from fusion.types import Estimate
+    rng = np.random.default_rng(17)
+    n, k = int(seconds * 100) + 1, int(seconds) + 1
+    t0 = 1_700_000_000_000_000_000
+
+    def est(m, step_ns, name):
+        q = rng.normal(size=(m, 4))
+        a = rng.normal(size=(m, 3, 3)) * 1e-3
+        return Estimate(estimator=name, frame="eci", t_ns=t0 + np.arange(m, dtype=np.int64) * step_ns,
+                        q_ref_body_wxyz=q / np.linalg.norm(q, axis=1, keepdims=True),
+                        gyro_bias_body_rad_s=rng.normal(size=(m, 3)) * 1e-4, cov_att_rad2=a @ a.transpose(0, 2, 1),
+                        cov_bias_rad2_s2=a @ a.transpose(0, 2, 1) * 1e-4, omega_body_rad_s=rng.normal(size=(m, 3)))
+    return est(k, 1_000_000_000, "batch"), est(n, 10_000_000, "batch")
+
+
+def _traced_write_peak_mib(path, est, dense) -> float:
+    import tracemalloc
+
+    from logs.writer import write_fused
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        before = tracemalloc.get_traced_memory()[0]
+        write_fused(path, est, dense=dense)
+        return (tracemalloc.get_traced_memory()[1] - before) / 2**20
+    finally:
+        tracemalloc.stop()
+
+
+def test_write_fused_holds_one_window_of_messages_not_the_whole_output(tmp_path):
+    # issue #17: the writer must not hold every output message (nor a merge of all of them) at once. An hour's
+    # output is 1.08 million messages, ~190 MiB of CDR payloads (Imu 332 B, TF 124 B, Vector3Stamped 64 B a
+    # message); the whole-output merge alone (times, order, sizes, offsets: ~45 B a message) was ~50 MiB.
+    # Measured on this synthetic hour: 73.3 MiB before the windowed merge and the chunk-wise derived fields,
+    # 12.1 MiB after. What remains by design: one time window's merge (~2^17 messages x ~45 B = 6 MiB), one
+    # chunk's records, its zstd copy and its rows' encoded fields (~4 MiB), arrays of the 3,601 epochs
+    # (< 1 MiB). Bound 24 MiB: ~2x the measured for numpy / zstandard versions, a third of the old peak.
+    from mcap.reader import make_reader
+    est, dense = _synthetic_hour()
+    peak = _traced_write_peak_mib(tmp_path / "hour.mcap", est, dense)
+    with open(tmp_path / "hour.mcap", "rb") as fh:
+        stats = make_reader(fh).get_summary().statistics
+    assert stats.message_count == 3 * 360_001 + 2 * 3601                  # the file really holds the hour
+    assert peak < 24.0, f"write_fused of an hour: traced peak {peak:.1f} MiB"
+    # and it does not grow with the log: a quarter hour takes the same windows and chunks (measured 11.6 MiB,
+    # 0.5 below the hour; before: 20.0, 53 below). 4 MiB: a tenth of what a per-message merge adds in 45 min
+    est_q, dense_q = _synthetic_hour(900.0)
+    peak_q = _traced_write_peak_mib(tmp_path / "quarter.mcap", est_q, dense_q)
+    assert peak - peak_q < 4.0, f"hour {peak:.1f} MiB, quarter hour {peak_q:.1f} MiB"
