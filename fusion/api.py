@@ -96,6 +96,9 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
         s["mekf_agreement"] = ag
     with timing.phase("dense output"):
         dense = dense_estimate(est, meas, config, output_rate_hz=output_rate_hz)
+        # the blend's freed temporaries back to the system: without it they stayed resident beside the
+        # output (an hour of 100 Hz gyro: 399 -> 348 MiB RSS with the 80 MiB output held; issue #17)
+        heap.trim()
     with timing.phase("metrics"):
         acc_dense = accuracy(dense, meas)
     if acc_dense is not None:

@@ -104,7 +104,9 @@ def _backward(gyro_t, omega, ep_t, ep_q, ep_b, out_q, out_e):
         out_e[j] = e
 
 
-DENSE_BLOCK_ROWS = 1 << 16      # 65,536 rows (11 min of 100 Hz gyro): ~15 MiB of the blend's temporaries
+DENSE_BLOCK_ROWS = 1 << 12      # 4,096 rows (41 s of 100 Hz gyro): ~1 MiB of the blend's temporaries. Measured on an
+# hour of 100 Hz (mekf): peak 148 / 120 / 110 MiB above the start with 65,536 / 16,384 / 4,096 rows, the
+# output itself 80, the same 0.2 s; the rows are the same bits whatever the block (tests/test_memory.py)
 
 
 def _blend_block(idx, gyro_t, omega, ep_t, ep_q, ep_b, P, Pb, q_f, e_f, q_b, e_b, nd2,
