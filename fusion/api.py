@@ -101,6 +101,7 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
         heap.trim()
     with timing.phase("metrics"):
         acc_dense = accuracy(dense, meas)
+        heap.trim()              # its per-sample temporaries (~60 MiB an hour stayed resident) before the write
     if acc_dense is not None:
         s["accuracy_per_sample"] = acc_dense
     return Run(est, dense, s, setup, mekf, meas)
@@ -113,6 +114,8 @@ def write_fused(path, run: Run, *, copy_from=None) -> None:
     if run.meas is not None:                 # /tf body_truth, /fusion/mag_residual, /fusion/attitude_error
         from fusion.output_extras import run_extras
         extras = run_extras(run.estimate, run.meas, run.setup.config, run.dense)
+        from fusion import heap
+        heap.trim()                          # its problem arrays, freed (an hour: 36 MiB stayed resident)
     _write(str(path), run.estimate, copy_from=None if copy_from is None else str(copy_from), dense=run.dense,
            extras=extras)
 
