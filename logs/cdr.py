@@ -162,10 +162,10 @@ class Derived:
     sigma from a covariance) then exists for one chunk's rows at a time, not for the whole topic. ``fn``
     must work row by row, so the bytes are those of the whole array encoded at once."""
 
-    __slots__ = ("fn",)
+    __slots__ = ("fn", "n")
 
-    def __init__(self, fn):
-        self.fn = fn
+    def __init__(self, fn, n: int):
+        self.fn, self.n = fn, int(n)          # n: the rows it has (checked against the stamps at once)
 
 
 def derived_fields(fields: dict, idx=slice(None)) -> dict:
@@ -191,6 +191,8 @@ class EncodedTopic:
             if name not in dtype.names:
                 raise KeyError(f"{schema_name} has no field {name!r}; fields: {dtype.names}")
             if isinstance(value, Derived):                            # computed a chunk at a time (rows)
+                if value.n != n:
+                    raise ValueError(f"field {name}: expected {n} rows (one a stamp), got {value.n}")
                 self._derived[name] = value
                 continue
             value = np.asarray(value)

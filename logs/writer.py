@@ -55,7 +55,7 @@ def _ros_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
 def _ros_xyzw_rows(q_wxyz) -> Derived:
     """``_ros_xyzw`` computed a chunk's rows at a time by the encoder (no (n, 4) copy of the topic)."""
     q = np.asarray(q_wxyz, dtype=np.float64)
-    return Derived(lambda idx: q[idx][:, [1, 2, 3, 0]])
+    return Derived(lambda idx: q[idx][:, [1, 2, 3, 0]], len(q))
 
 
 def _sigma_rows(cov_n33) -> Derived:
@@ -66,7 +66,7 @@ def _sigma_rows(cov_n33) -> Derived:
     def fn(idx):
         var = np.diagonal(cov[idx], axis1=1, axis2=2)
         return np.sqrt(np.where(var >= 0.0, var, np.nan))
-    return Derived(fn)
+    return Derived(fn, len(cov))
 
 
 def _unknown_cov() -> np.ndarray:

@@ -1047,3 +1047,17 @@ def test_copy_of_an_input_that_changed_after_its_scan_fails_with_one_line(tmp_pa
     logs.writer.copy_input(out, scan)
     with pytest.raises(LogError, match="a.mcap: expected the input log unchanged while it is copied"):
         out.finish()
+
+
+def test_a_derived_field_of_the_wrong_length_fails_when_the_topic_is_added(rng):
+    """The quaternion reordering is computed a chunk at a time (logs.cdr.Derived): a quaternion array with a
+    row fewer than its stamps must fail when the topic is added, with one line, not with an IndexError in
+    the last chunk of the write (Estimate checks its own shapes; this is the writer's own guard)."""
+    out = logs.mcap_file.McapFile(io.BytesIO())
+    q = _unit_quats(rng, 299)
+    with pytest.raises(ConfigError, match=r"/tf.*rotation: expected 300 rows \(one a stamp\), got 299"):
+        out.topic(S.TOPIC_TF, S.TF_MESSAGE, _times(300, 10_000_000), "eci", child_frame_id="body",
+                  rotation=logs.writer._ros_xyzw_rows(q))
+    out.topic(S.TOPIC_TF, S.TF_MESSAGE, _times(299, 10_000_000), "eci", child_frame_id="body",
+              rotation=logs.writer._ros_xyzw_rows(q))                # the right length is taken
+    assert len(out.series) == 1 and len(out.series[0].payloads) == 299
