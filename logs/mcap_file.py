@@ -25,7 +25,7 @@ from mcap.opcode import Opcode
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
                           Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
-from fusion import heap
+from fusion.heap import trim as heap_trim
 from fusion.errors import ConfigError
 from fusion.version import __version__
 
@@ -324,9 +324,9 @@ class McapFile:
                 i0 = i1
             carry = (t_win[i0:], sid_win[i0:], row_win[i0:])
             # the window's chunk buffers (records, zstd output, record bytes: ~1 MiB each, some under the
-            # mmap threshold) freed back to the system: left to malloc, an hour's write kept ~40 MiB of freed
-            # heap resident (RSS peak +65 MiB over the start where the traced peak was +25)
-            heap.trim()
+            # mmap threshold) given back to the system: left to malloc, ~45 MiB of an hour's freed buffers
+            # stayed resident after the write (measured 410 -> 365 MiB RSS after it, the start 348)
+            heap_trim()
         counts: dict = {}
         for s in series:
             counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)

@@ -647,8 +647,10 @@ def test_chunks_read_from_their_index_match_the_record_walk(multi_chunk_log, mon
 def test_logs_imports_no_estimator_or_cli():
     # the shared vocabulary, the one atomic writer (fusion.atomic: plain file plumbing, no format) and the
     # one definition of a gap (fusion.gaps, numpy only); not the package root `fusion`, whose __init__
-    # reaches fusion.api and so logs/ again (an import cycle)
-    allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version", "fusion.gaps"}
+    # reaches fusion.api and so logs/ again (an import cycle); fusion.heap (ctypes only: the writer gives its
+    # freed chunk buffers back to the system, issue #17)
+    allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version", "fusion.gaps",
+               "fusion.heap"}
     for path in (REPO / "logs").glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
