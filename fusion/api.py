@@ -96,8 +96,12 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
         s["mekf_agreement"] = ag
     with timing.phase("dense output"):
         dense = dense_estimate(est, meas, config, output_rate_hz=output_rate_hz)
+        # the blend's freed temporaries back to the system: without it they stayed resident beside the
+        # output (an hour of 100 Hz gyro: 399 -> 348 MiB RSS with the 80 MiB output held; issue #17)
+        heap.trim()
     with timing.phase("metrics"):
         acc_dense = accuracy(dense, meas)
+        heap.trim()              # its per-sample temporaries (~60 MiB an hour stayed resident) before the write
     if acc_dense is not None:
         s["accuracy_per_sample"] = acc_dense
     return Run(est, dense, s, setup, mekf, meas)
@@ -110,6 +114,8 @@ def write_fused(path, run: Run, *, copy_from=None) -> None:
     if run.meas is not None:                 # /tf body_truth, /fusion/mag_residual, /fusion/attitude_error
         from fusion.output_extras import run_extras
         extras = run_extras(run.estimate, run.meas, run.setup.config, run.dense)
+        from fusion import heap
+        heap.trim()                          # its problem arrays, freed (an hour: 36 MiB stayed resident)
     _write(str(path), run.estimate, copy_from=None if copy_from is None else str(copy_from), dense=run.dense,
            extras=extras)
 
