@@ -7,7 +7,7 @@ from __future__ import annotations
 
 
 def calibration_summary(diagnostics: dict) -> dict | None:
-    """The gyro calibration state of a run (fusion/estimators/graph.calibration_diagnostics) for the summary:
+    """The gyro calibration state of a run (fusion/estimators/calib_point.calibration_diagnostics) for the summary:
     each of the 9 (+1) numbers in display units (scale and cross-axis in %, 1 % = 0.01 rad = 0.573 deg of
     axis misalignment; time offset in ms) with its 1-sigma from the marginals, its prior sigma, and
     "unobservable" when the posterior sigma is not below ``shrink_threshold`` x the prior sigma (the

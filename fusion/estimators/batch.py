@@ -23,9 +23,9 @@ from fusion.errors import EstimationError, FusionError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_point_error_rad,
-                                     calibration_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
+from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      initial_values, make_estimate, prior_graph)
+from fusion.estimators.calib_point import CALIB_POINT_TOL_RAD, calib_point_error_rad, calibration_diagnostics
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 
@@ -177,7 +177,7 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
                                        np.zeros_like(b_new[:-1]) if bias_hat is None else bias_hat[:-1])
             bias_hat, init = b_new, result
             stale = np.any(off > BIAS_POINT_TOL_RAD)
-            if config.gyro_calibration:      # and the calibration point C(0) (graph.calib_point_error_rad)
+            if config.gyro_calibration:      # and the calibration point C(0) (calib_point.calib_point_error_rad)
                 c_new = np.asarray(result.atVector(C(0)))
                 c_old = np.zeros_like(c_new) if calib_hat is None else calib_hat
                 ks = np.arange(K - 1)

@@ -152,7 +152,7 @@ def dense_estimate(est: Estimate, meas: Measurements, config: EstimatorConfig, *
     gyro_t = np.ascontiguousarray(meas.gyro_t_ns[ok] - np.int64(round(config.gyro_delay_s * 1e9)))
     omega = np.ascontiguousarray(meas.omega_body_rad_s[ok], dtype=float)
     cal = (est.diagnostics or {}).get("gyro_calibration")
-    if cal is not None:              # the estimated scale / cross-axis correction (graph.calibration_diagnostics)
+    if cal is not None:              # the estimated scale / cross-axis correction (calib_point.calibration_diagnostics)
         omega = np.ascontiguousarray(omega @ np.asarray(cal["correction_matrix"], dtype=float).T)
     ep_t = np.ascontiguousarray(est.t_ns)
     ep_q = np.ascontiguousarray(est.q_ref_body_wxyz, dtype=float)

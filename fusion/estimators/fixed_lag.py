@@ -13,7 +13,8 @@ import gtsam
 from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import GraphBuilder, base_diagnostics, calibration_diagnostics, isam2_params
+from fusion.estimators.graph import GraphBuilder, base_diagnostics, isam2_params
+from fusion.estimators.calib_point import calibration_diagnostics
 from fusion.estimators.problem import build_problem
 from fusion.estimators.isam2 import IncrementalGraph
 from fusion.types import Estimate, Measurements

@@ -56,6 +56,7 @@ from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.estimators import gates, gravity_windows, rotations
 from fusion.estimators.alignment import Alignment, align
 from fusion.estimators.base import EstimatorConfig
+from fusion.estimators.calib_point import calibration_prior_sigmas
 from fusion.estimators.problem import Problem
 from fusion.types import Estimate
 
@@ -411,44 +412,6 @@ def initial_values(al: Alignment, config: EstimatorConfig) -> gtsam.Values:
     if config.gyro_calibration:
         v.insert(C(0), np.zeros(gc.CALIB_DIM))
     return v
-
-
-def calibration_prior_sigmas(config: EstimatorConfig) -> np.ndarray:
-    """The prior sigmas of C(0) (10,), in C's order (factors/gyro_calibration.CALIB_NAMES)."""
-    return gc.prior_sigmas(config.calib_scale_prior_sigma, config.calib_misalign_prior_sigma_rad,
-                           config.calib_time_offset_prior_sigma_s)
-
-
-def calibration_diagnostics(value_fn, marginal_fn, config: EstimatorConfig) -> dict:
-    """C(0) with 1-sigma from the marginals, each component flagged unobservable when its posterior sigma is
-    not below ``gc.OBSERVABLE_SHRINK`` x its prior sigma (the motion did not excite it), for the summary."""
-    c = np.asarray(value_fn(C(0)), dtype=float)
-    cov = np.asarray(marginal_fn(C(0)), dtype=float)
-    comps = gc.observability(c, cov, calibration_prior_sigmas(config))
-    rows = []
-    for i, comp in enumerate(comps):
-        estimated = i != gc.I_TIME_OFFSET or config.gyro_time_offset
-        rows.append({"name": comp.name, "value": comp.value, "sigma": comp.sigma, "prior_sigma": comp.prior_sigma,
-                     "estimated": estimated, "observable": bool(comp.observable and estimated)})
-    return {"gyro_calibration": {"components": rows, "shrink_threshold": gc.OBSERVABLE_SHRINK,
-                                 "correction_matrix": gc.correction_matrix(c).tolist(),
-                                 "time_offset_estimated": bool(config.gyro_time_offset)}}
-
-
-CALIB_POINT_TOL_RAD = 1e-5      # as bias_point.BIAS_POINT_TOL_RAD: a re-build when C's point turns an interval more
-
-
-def calib_point_error_rad(builder: "GraphBuilder", intervals, c_solved: np.ndarray, c_hat) -> np.ndarray:
-    """Per interval k: the rotation (rad) the scale / cross-axis linearisation point's error makes over the
-    interval, max |dm| x the angle turned, and the time offset's, |d dt| x the interval's largest rate."""
-    c_solved = np.asarray(c_solved, dtype=float)
-    out = np.zeros(len(intervals))
-    for i, k in enumerate(intervals):
-        d = np.abs(c_solved - np.asarray(c_hat[i], dtype=float))
-        _, w, _ = builder._interval_gyro(int(k))
-        rate = float(np.linalg.norm(w, axis=1).max()) if len(w) else 0.0
-        out[i] = float(d[:9].max()) * builder.interval_turn_rad(int(k)) + float(d[gc.I_TIME_OFFSET]) * rate
-    return out
 
 
 def hard_iron_diagnostics(values_or_solver, marginal_fn) -> dict:

@@ -30,9 +30,9 @@ from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
-from fusion.estimators.graph import (CALIB_POINT_TOL_RAD, GraphBuilder, base_diagnostics, calib_point_error_rad,
-                                     calibration_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
+from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      initial_values, isam2_params, make_estimate, prior_graph)
+from fusion.estimators.calib_point import CALIB_POINT_TOL_RAD, calib_point_error_rad, calibration_diagnostics
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 

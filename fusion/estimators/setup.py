@@ -27,7 +27,7 @@ import numpy as np
 from fusion.constants import ACCEL_SIGMA_M_S2, REST_SPEED_SIGMA_M_S, SPEED_CORRELATION_S, SPEED_SIGMA_M_S
 from fusion.errors import ConfigError
 from fusion.estimators import noise_id
-from fusion.estimators.base import EstimatorConfig, config_from_profiles
+from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.model_number import ModelNumber
 from fusion.estimators.setup_field import (field_departs_from_igrf, local_field_rows, model_field,
                                            profile_mag_sigma, widen_heading_reference)
