@@ -52,20 +52,17 @@ def align_specific_force(gyro_t_ns, omega, accel, i0: int, i1: int) -> np.ndarra
         return np.nanmean(np.einsum("nij,nj->ni", dR, accel[i0:i1]), axis=0)
 
 
-def carried_mag_mean(prob: Problem, i0: int, m0: int, n0: int, cfg: EstimatorConfig) -> np.ndarray:
-    """The mean of magnetometer samples [m0, m0 + n0), each carried into gyro sample i0's body frame by the
-    gyro (bias unknown: zero, or fusion.second_start's attitude-free estimate); samples outside the gyro's
-    span are held at its ends."""
+def carried_mag_body(prob: Problem, i0: int, sel: np.ndarray, cfg: EstimatorConfig) -> np.ndarray:
+    """Magnetometer samples ``sel`` (n, 3), each carried into gyro sample i0's body frame by the gyro (bias
+    unknown: zero, or fusion.second_start's attitude-free estimate when it sets config.align_bias_rad_s)."""
     carry_bias = np.zeros(3) if cfg.align_bias_rad_s is None else np.asarray(cfg.align_bias_rad_s, dtype=float)
-    t_m = prob.mag_t_ns[m0:m0 + n0]
-    i_end = int(np.searchsorted(prob.gyro_t_ns, t_m[-1], side="right"))
+    i_end = int(np.searchsorted(prob.gyro_t_ns, prob.mag_t_ns[sel[-1]], side="right"))
     i_end = min(max(i_end, i0 + 2), len(prob.gyro_t_ns) - 1)
-    if i_end <= i0:
-        return prob.b_body_T[m0:m0 + n0].mean(axis=0)
-    t_q = np.clip(t_m, prob.gyro_t_ns[i0], prob.gyro_t_ns[i_end])
+    if i_end <= i0:                          # no gyro after sample i0: nothing to carry with
+        return prob.b_body_T[sel]
     dR = rotations.partial_rotations(prob.omega[i0:i_end], prob.gyro_t_ns[i0:i_end], int(prob.gyro_t_ns[i_end]),
-                                     t_q, carry_bias)
-    return np.einsum("nij,nj->ni", dR, prob.b_body_T[m0:m0 + n0]).mean(axis=0)
+                                     np.maximum(prob.mag_t_ns[sel], prob.gyro_t_ns[i0]), carry_bias)
+    return np.einsum("nij,nj->ni", dR, prob.b_body_T[sel])
 
 
 def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, start_kf: int = 0) -> Alignment:
@@ -94,7 +91,7 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
             # accelerometer's are: a plain mean of samples spread over 0.5-1 s of a 1 rad/s turn put TRIAD
             # 23 deg off (then the innovation gate rejected the samples that would have corrected it)
             Rb = attitude.triad(up_ref, acc, prob.b_ref_T[m0:m0 + n0].mean(axis=0),
-                                carried_mag_mean(prob, i0, m0, n0, cfg))
+                                carried_mag_body(prob, i0, np.arange(m0, m0 + n0), cfg).mean(axis=0))
             s = math.radians(2.0)   # an accelerometer tilt is good to ~1 deg at rest; heading from the compass
             return Alignment(Rb, np.eye(3) * s**2 * 4, "triad-gravity-mag", 0.0, 0.0, None)
     # the window must not reach across the next gyro gap
@@ -111,14 +108,7 @@ def align(prob: Problem, meas: Measurements | None, config: EstimatorConfig, sta
     if len(enough):
         sel = sel[: enough[0] + 1]
     sweep = frames.cone_angle_deg(prob.b_ref_T[sel])
-    # carry body vectors to keyframe start_kf with the gyro (bias unknown: zero; fusion.second_start's
-    # attitude-free estimate when it sets config.align_bias_rad_s)
-    carry_bias = np.zeros(3) if cfg.align_bias_rad_s is None else np.asarray(cfg.align_bias_rad_s, dtype=float)
-    i_end = np.searchsorted(prob.gyro_t_ns, prob.mag_t_ns[sel[-1]], side="right")
-    i_end = min(max(i_end, i0 + 2), len(prob.gyro_t_ns) - 1)
-    dR = rotations.partial_rotations(prob.omega[i0:i_end], prob.gyro_t_ns[i0:i_end], int(prob.gyro_t_ns[i_end]),
-                                np.maximum(prob.mag_t_ns[sel], prob.gyro_t_ns[i0]), carry_bias)
-    b0 = np.einsum("nij,nj->ni", dR, prob.b_body_T[sel])
+    b0 = carried_mag_body(prob, i0, sel, cfg)          # body vectors carried to keyframe start_kf
     window_s = (prob.mag_t_ns[sel[-1]] - prob.mag_t_ns[sel[0]]) * 1e-9
     if sweep < 3.0:
         Rb = attitude.align_single_vector(prob.b_ref_T[sel].mean(axis=0), b0.mean(axis=0))
