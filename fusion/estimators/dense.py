@@ -31,7 +31,8 @@ SMOOTHERS = ("isam2", "fixed-lag", "batch")
 
 
 @maybe_njit
-def _step(q, wx, wy, wz, dt):
+def gyro_step(q, wx, wy, wz, dt):
+    """q <- q Exp((wx, wy, wz) dt) in place: one held gyro rate (also fusion.live.propagate_kernel's step)."""
     px, py, pz = wx * dt, wy * dt, wz * dt
     s, c, d, hs, hc = so3_coefficients(px * px + py * py + pz * pz)
     quat_multiply(q, hc, hs * px, hs * py, hs * pz, False)
@@ -63,7 +64,7 @@ def _forward(gyro_t, omega, ep_t, ep_q, ep_b, out_q, out_e):
             t_next = tau
             if i + 1 < n and gyro_t[i + 1] < tau:
                 t_next = gyro_t[i + 1]
-            _step(q, omega[i, 0] - b[0], omega[i, 1] - b[1], omega[i, 2] - b[2], (t_next - t_cur) * 1e-9)
+            gyro_step(q, omega[i, 0] - b[0], omega[i, 1] - b[1], omega[i, 2] - b[2], (t_next - t_cur) * 1e-9)
             t_cur = t_next
             if i + 1 < n and gyro_t[i + 1] <= t_cur:
                 i += 1
@@ -96,7 +97,7 @@ def _backward(gyro_t, omega, ep_t, ep_q, ep_b, out_q, out_e):
         b = ep_b[e - 1] if e > 0 else ep_b[0]
         while t_cur > tau:
             t_prev = gyro_t[i] if gyro_t[i] > tau else tau
-            _step(q, b[0] - omega[i, 0], b[1] - omega[i, 1], b[2] - omega[i, 2], (t_cur - t_prev) * 1e-9)
+            gyro_step(q, b[0] - omega[i, 0], b[1] - omega[i, 1], b[2] - omega[i, 2], (t_cur - t_prev) * 1e-9)
             t_cur = t_prev
             if i > 0 and gyro_t[i] >= t_cur:
                 i -= 1

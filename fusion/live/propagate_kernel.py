@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from fusion.estimators.jit import maybe_njit
-from fusion.estimators.mekf_kernels import quat_multiply, so3_coefficients
+from fusion.estimators.dense import gyro_step
 
 
 @maybe_njit
@@ -12,9 +12,5 @@ def carry(q, omega, gyro_t_ns, bias, out_q):
     n = out_q.shape[0]
     for j in range(n):
         dt = (gyro_t_ns[j + 1] - gyro_t_ns[j]) * 1e-9
-        px = (omega[j, 0] - bias[0]) * dt
-        py = (omega[j, 1] - bias[1]) * dt
-        pz = (omega[j, 2] - bias[2]) * dt
-        s, c, d, hs, hc = so3_coefficients(px * px + py * py + pz * pz)
-        quat_multiply(q, hc, hs * px, hs * py, hs * pz, False)
+        gyro_step(q, omega[j, 0] - bias[0], omega[j, 1] - bias[1], omega[j, 2] - bias[2], dt)
         out_q[j] = q
