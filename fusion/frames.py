@@ -118,6 +118,18 @@ def R_ned_ref(frame: str) -> np.ndarray:
     raise ValueError(f"local frame must be 'ned' or 'enu', got {frame!r}")
 
 
+def quat_multiply_wxyz(p_wxyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
+    """Hamilton product p (x) q of scalar-first quaternions, broadcasting over leading axes."""
+    p = np.asarray(p_wxyz, dtype=float)
+    q = np.asarray(q_wxyz, dtype=float)
+    pw, px, py, pz = np.moveaxis(p, -1, 0)
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
+                     pw * qx + px * qw + py * qz - pz * qy,
+                     pw * qy - px * qz + py * qw + pz * qx,
+                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
+
+
 def quat_wxyz_to_rotation(q_wxyz) -> Rotation:
     """scipy Rotation from scalar-first quaternions (scipy's own default is xyzw: H4)."""
     q = np.asarray(q_wxyz, dtype=float)

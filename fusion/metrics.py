@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from fusion.calibration_summary import calibration_rows, calibration_summary
-from fusion.frames import cone_angle_deg, quat_wxyz_to_rotation
+from fusion.frames import cone_angle_deg, quat_multiply_wxyz, quat_wxyz_to_rotation
 from fusion.types import Estimate, Measurements, Reference, Truth
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
 from fusion.units import fmt3 as _fmt3
@@ -70,15 +70,6 @@ def _unit(q: np.ndarray) -> np.ndarray:
     return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
 
 
-def quat_mul_wxyz(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    pw, px, py, pz = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
-    qw, qx, qy, qz = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
-                     pw * qx + px * qw + py * qz - pz * qy,
-                     pw * qy - px * qz + py * qw + pz * qx,
-                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
-
-
 def _conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
@@ -115,8 +106,8 @@ def slerp_quat_wxyz(key_t_ns: np.ndarray, q_wxyz: np.ndarray, t_ns: np.ndarray) 
     tq = (np.clip(t_ns, key_t_ns[0], key_t_ns[-1]) - key_t_ns[0]).astype(float)
     i = np.clip(np.searchsorted(times, tq) - 1, 0, len(times) - 2)
     alpha = (tq - times[i]) / (times[i + 1] - times[i])
-    rel = quat_log_wxyz(quat_mul_wxyz(_conj(q_wxyz[i]), q_wxyz[i + 1]))
-    return quat_mul_wxyz(q_wxyz[i], quat_exp_wxyz(rel * alpha[:, None]))
+    rel = quat_log_wxyz(quat_multiply_wxyz(_conj(q_wxyz[i]), q_wxyz[i + 1]))
+    return quat_multiply_wxyz(q_wxyz[i], quat_exp_wxyz(rel * alpha[:, None]))
 
 
 def attitude_error_ref_rad(est: Estimate, truth: Truth) -> tuple[np.ndarray, np.ndarray]:
@@ -126,7 +117,7 @@ def attitude_error_ref_rad(est: Estimate, truth: Truth) -> tuple[np.ndarray, np.
     inside = (est.t_ns >= tt[0]) & (est.t_ns <= tt[-1])
     q_true = slerp_quat_wxyz(tt, truth.q_ref_body_wxyz, est.t_ns)
     q_est = _unit(np.asarray(est.q_ref_body_wxyz, dtype=float))
-    return quat_log_wxyz(quat_mul_wxyz(q_est, _conj(q_true))), inside
+    return quat_log_wxyz(quat_multiply_wxyz(q_est, _conj(q_true))), inside
 
 
 def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:

@@ -32,23 +32,12 @@ import numpy as np
 from scipy.integrate import DOP853, OdeSolution, solve_ivp
 
 from fusion.constants import MU_EARTH_M3_S2, OMEGA_EARTH_RAD_S
+from fusion.frames import quat_multiply_wxyz
 from fusion.errors import ConfigError, FusionError
 from fusion.sensors import readonly_array
 
 
 # ----------------------------------------------------------------------------- quaternion helpers
-
-def quat_multiply_wxyz(p_wxyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
-    """Hamilton product p (x) q of scalar-first quaternions, broadcasting over leading axes."""
-    p = np.asarray(p_wxyz, dtype=float)
-    q = np.asarray(q_wxyz, dtype=float)
-    pw, px, py, pz = np.moveaxis(p, -1, 0)
-    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
-    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
-                     pw * qx + px * qw + py * qz - pz * qy,
-                     pw * qy - px * qz + py * qw + pz * qx,
-                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
-
 
 def quat_wxyz_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices R_a_b from unit quaternions q_a_b (scalar first)."""

@@ -49,7 +49,8 @@ import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
 from fusion.errors import ConfigError
-from fusion.simulate.dynamics import quat_about_z_wxyz, quat_multiply_wxyz, quat_wxyz_to_matrix
+from fusion.frames import quat_multiply_wxyz
+from fusion.simulate.dynamics import quat_about_z_wxyz, quat_wxyz_to_matrix
 from fusion.units import DEG2RAD
 
 MOTIONS = ("rest", "texting", "swinging", "pocket")
