@@ -457,7 +457,7 @@ def test_rotation_about_one_axis_leaves_the_others_unobservable():
 
 @pytest.mark.xfail(strict=True, reason="measured: on a perfect gyro the state costs +0.0096 +- 0.0058 deg RMS over 8 "
                    "seeds (35 %, 0.027 -> 0.037 deg) where its marginals predict +1.6 %; why is open (issue #16), "
-                   "and it is why --gyro-calibration defaults to off")
+                   "and it is why --gyro-calibration auto asks for a large ratio (setup.AUTO_AIDING_RATIO)")
 def test_calibration_on_a_perfect_gyro_costs_no_accuracy():
     """No injected error: the state (9 more unknowns) must not cost attitude accuracy beyond the run-to-run
     spread of the seeds."""
@@ -477,11 +477,13 @@ def test_setup_auto_switch_and_summary_rows():
     meas = _log(np.random.default_rng(13), _tumbling, duration_s=30.0, sensitivity=np.eye(3) + E_INJECT)
     default = {m["name"]: m for m in api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0
                                                    ).summary["model"]}
-    assert default["gyro_calibration"]["value"] == "off"             # the default (README "Gyro calibration")
-    run = api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0, gyro_calibration="auto")
+    # the default is auto; on this ~0.8 rad/s tumble the 3 % default scale prior leaves ~1.4 deg a keyframe, ~5x
+    # the gravity window's 0.29 deg, below the 20x that turns the state on (tests/test_fast_rotation.py has one above)
+    assert default["gyro_calibration"]["value"] == "off", default["gyro_calibration"]
+    assert default["gyro_calibration"]["source"].startswith("auto:") and "below 20 x" in default["gyro_calibration"]["source"]
+    run = api.estimate(meas, "batch", check=False, frame="ned", declination_deg=0.0, gyro_calibration="on")
     model = {m["name"]: m for m in run.summary["model"]}
-    # the log names no sensor: auto compares the 3 % default scale prior x ~0.8 rad/s RMS rate with the noise
-    assert model["gyro_calibration"]["value"] == "on" and model["gyro_calibration"]["source"].startswith("auto")
+    assert model["gyro_calibration"]["value"] == "on"
     assert model["gyro_scale_prior_sigma"]["source"].startswith("default")
     cal = run.summary["gyro_calibration"]
     assert [c["name"] for c in cal["components"]][-1] == "time_offset"

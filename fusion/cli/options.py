@@ -28,8 +28,8 @@ def add_estimation_options(s) -> None:
                    help="reference field: local = a constant field measured in the log (ground), igrf = IGRF-14; "
                         "auto (default): local on the ground for a sensor the log does not name, else IGRF-14")
     s.add_argument("--gyro-calibration", default=None, choices=["auto", "on", "off"],
-                   help="gyro scale-factor / cross-axis state in the graph (a Python factor per keyframe): off "
-                        "(default), on, or auto = on when the motion excites it (README 'Gyro calibration')")
+                   help="gyro scale-factor / cross-axis state in the graph (a Python factor per keyframe): auto "
+                        "(default: on when the motion leaves more attitude error a keyframe than the aiding corrects), on, off (README 'Gyro calibration')")
     s.add_argument("--gyro-time-offset", default=None, action=argparse.BooleanOptionalAction,
                    help="with the calibration state, also estimate the gyro-magnetometer time offset (default: "
                         "for a gyro the log names no profile for)")
@@ -57,7 +57,7 @@ def run_options(args):
                       declination_deg=getattr(args, "declination", None),
                       gravity=not bool(getattr(args, "no_gravity", False)),
                       field_model=getattr(args, "field_model", None) or "auto",
-                      gyro_calibration=getattr(args, "gyro_calibration", None) or "off",
+                      gyro_calibration=getattr(args, "gyro_calibration", None) or "auto",
                       gyro_time_offset=getattr(args, "gyro_time_offset", None))
 
 

@@ -204,7 +204,7 @@ class GraphBuilder:
         modelled, not gated (``gravity_gated`` stays 0)."""
         p = self.prob
         i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
-        f, rate, n, spread = gravity_windows.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        f, rate, n, spread = gravity_windows.window_specific_force(self._carry_rates(w), p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
         T = (int(p.kf_t_ns[j]) - int(p.kf_t_ns[j - 1])) * 1e-9
         if n == 0:
             p.counts["gravity_no_accel"] += 1
@@ -258,7 +258,7 @@ class GraphBuilder:
         if p.accel is None or cfg.frame not in ("ned", "enu"):
             return None
         i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
-        f, rate, n, _ = gravity_windows.window_specific_force(w, p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        f, rate, n, _ = gravity_windows.window_specific_force(self._carry_rates(w), p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
         if n and gravity_windows.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
             return f / np.linalg.norm(f)
         return None

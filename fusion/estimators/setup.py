@@ -54,6 +54,20 @@ PROFILE_TIME_OFFSET_SIGMA_S = 0.02          # a profile's low-pass delay is remo
 # 2.9): the state gained nothing there even with 0.8 % scale errors injected (0.1321 vs 0.1333 deg RMS over
 # 1200 s) and cost accuracy over 300 s (0.056 -> 0.075 deg); 10 keeps such logs off with a margin
 AUTO_EXCITATION_RATIO = 10.0
+# ... and when the attitude that rate error leaves over a keyframe (prior x variation x keyframe interval) is at
+# least this many times what the aiding sensors give a keyframe on their own (``_aiding_sigma_rad``): below it
+# the gravity / magnetometer factors correct the error each keyframe and the state's ten loosely constrained
+# numbers cost more than they remove. Measured (isam2, every sample, defaults otherwise), ratio: off -> on:
+#   BROAD 02 / 05, hand-turned (7.9 / 5.2): 0.93 / 0.68 deg -> 0.86 / 0.72 (tilt 0.51 / 0.38 -> 0.63 / 0.51)
+#   simulated handheld walk, no profile, 120 s (13): tilt 0.26 -> 0.59 deg (tests/test_gravity_velocity.py)
+#   simulated hand rotation of an anonymous MEMS IMU, 0.5 % scale, 0.3 % cross-axis, 30 s
+#   (tests/test_fast_rotation.py), peak 150 / 300 / 500 / 1000 deg/s (12.6 / 16 / 27 / ~60):
+#   0.83 / 1.20 / 2.05 / 3.96 deg (NEES 131 / 343 / 844 / 2,324) -> 0.79 / 0.72 / 0.49 / 0.66 (NEES 40 / 1.7 / 0.9 / 1.7)
+# Why the state costs tilt on the walk and on BROAD is not known (its gravity windows are carried with the
+# calibrated rate as the magnetometer's); 20 keeps those off and turns it on where leaving it out costs 3-6x:
+# a 300 deg/s turn (16) stays off and loses 0.5 deg. The simulated orbits, the named handheld walk (4.5) and
+# the phone trials (5.2, 7.9) stay off.
+AUTO_AIDING_RATIO = 20.0
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
 # magDipTh 10 deg, magCurrentTau 0.05 s ~ a 0.1 s moving mean, magMinUndisturbedTime 0.5 s,
 # magMaxRejectionTime 60 s); fusion/estimators/gates.py and graph.GraphBuilder._dip_gate
@@ -78,8 +92,8 @@ class RunOptions:
     declination_deg: Optional[float] = None
     gravity: bool = True
     field_model: str = "auto"             # auto: local field on the ground for an unknown sensor, IGRF in orbit
-    gyro_calibration: str = "off"         # gyro scale / cross-axis state: off (default: README "Gyro calibration"
-                                          # measures why) | on | auto (on when the motion excites it)
+    gyro_calibration: str = "auto"        # gyro scale / cross-axis state: auto (default: on when the motion leaves
+                                          # more than the aiding corrects, AUTO_AIDING_RATIO) | on | off
     gyro_time_offset: Optional[bool] = None   # also the gyro-magnetometer time offset; None: when calibrating a
                                               # gyro we have no profile for (no low-pass delay known)
 
@@ -290,7 +304,9 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
             over["gravity_sigma_rad"] = gsig
     # --- gyro calibration state (scale, cross-axis, time offset): factors/gyro_calibration.py
     crows, cover = _calibration(meas, options, gp if gyro_name is not None else None, gyro_name, gyro_nd, kf_dt,
-                                over.get("mag_model", base.mag_model), options.hard_iron)
+                                over.get("mag_model", base.mag_model), options.hard_iron,
+                                _aiding_sigma_rad(meas, finite, mag_sigma, kf_dt,
+                                                  ground and meas.accel_body_m_s2 is not None and over.get("gravity", True)))
     rows += crows
     over.update(cover)
     kw = dict(gyro_delay_s=delay, gyro_noise_density_rad_s_sqrt_hz=gyro_nd,
@@ -318,8 +334,25 @@ def excitation(meas: Measurements) -> float:
     return float(np.sqrt(np.sum(np.var(w, axis=0)))) if len(w) > 1 else 0.0
 
 
+def _aiding_sigma_rad(meas: Measurements, finite: np.ndarray, mag_sigma_T: float, kf_dt_s: float,
+                      gravity: bool) -> tuple[float, str]:
+    """(sigma rad, what) of the attitude the aiding sensors give a keyframe on their own: the gravity window's
+    error beyond the motion (``ACCEL_SIGMA_M_S2`` over g) on the ground with an accelerometer, else the
+    magnetometer's samples of a keyframe (``mag_sigma`` over |B|, averaged over the keyframe's samples). What a
+    scale / cross-axis error left out of the model competes with (``_calibration``'s auto test)."""
+    out = []
+    if gravity:
+        out.append((ACCEL_SIGMA_M_S2 / 9.81, "the gravity window's"))
+    b = np.linalg.norm(meas.b_body_T[finite], axis=1)
+    if len(b) > 2 and np.median(b) > 0:
+        f_mag = 1e9 / float(np.median(np.diff(meas.mag_t_ns[finite])))
+        per_kf = max(1.0, f_mag * kf_dt_s)
+        out.append((mag_sigma_T / float(np.median(b)) / math.sqrt(per_kf), "the magnetometer's"))
+    return min(out) if out else (math.inf, "none")
+
+
 def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd: float, kf_dt_s: float,
-                 mag_model: str, hard_iron: bool):
+                 mag_model: str, hard_iron: bool, aiding=(math.inf, "none")):
     """(ModelNumber rows, EstimatorConfig overrides) of the gyro calibration state."""
     rows = []
     scale, misalign = None, None
@@ -340,10 +373,15 @@ def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd
     rms = excitation(meas)
     need = AUTO_EXCITATION_RATIO * gyro_nd / math.sqrt(kf_dt_s)
     if options.gyro_calibration == "auto":
-        on = scale * rms >= need
+        turn = scale * rms * kf_dt_s                 # the attitude a scale error leaves per keyframe, rad
+        sig_aid, what = aiding
+        on_noise, on_aid = scale * rms >= need, turn >= AUTO_AIDING_RATIO * sig_aid
+        on = on_noise and on_aid
         why = (f"auto: the log's rate variation {math.degrees(rms):.3g} deg/s x the {scale:.2g} scale prior = "
-               f"{math.degrees(scale * rms):.2g} deg/s, {'at or above' if on else 'below'} {AUTO_EXCITATION_RATIO:g} x the "
-               f"gyro noise over a keyframe ({math.degrees(need):.2g} deg/s)")
+               f"{math.degrees(scale * rms):.2g} deg/s, {'at or above' if on_noise else 'below'} "
+               f"{AUTO_EXCITATION_RATIO:g} x the gyro noise over a keyframe ({math.degrees(need):.2g} deg/s); "
+               f"{math.degrees(turn):.2g} deg a keyframe, {'at or above' if on_aid else 'below'} "
+               f"{AUTO_AIDING_RATIO:g} x {what} attitude sigma a keyframe ({math.degrees(sig_aid):.2g} deg)")
     else:
         on = options.gyro_calibration == "on"
         why = f"--gyro-calibration {options.gyro_calibration}" + (" (the default)" if not on else "")
