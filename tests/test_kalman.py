@@ -509,7 +509,7 @@ def test_mekf_kernel_leaves_no_epoch_unwritten(monkeypatch):
 
     def skips_first(*args):
         out = real(*args)
-        args[-5][0] = np.nan                 # out_q of the chunk's first epoch, as if never written
+        args[-6][0] = np.nan                 # out_q of the chunk's first epoch, as if never written
         return out
 
     monkeypatch.setattr(mekf_mod, "run_numpy", skips_first)

@@ -117,6 +117,7 @@ loop), ``mekf_bank`` (the hypothesis bank, gap restarts, replay); this one runs 
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -237,7 +238,18 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
         r_var = (config.mag_sigma_T * NT_PER_T / b_h) ** 2       # rad^2: per-sample heading variance
     M = len(mag_t)
     g_meas, g_use, g_ref, g_var = gravity_epochs(prob, config)
-    noise = (nd2, rw2, r_var, yaw_mode, g_meas, g_use, g_ref, g_var)
+    # the graph's dip test (GraphBuilder._dip_gate) on the filter's predicted vertical: a sample whose dip departs
+    # from the reference's is a disturbance (a magnet, steel) and is not used; only with gravity, whose
+    # updates hold the vertical independently of the magnetometer
+    dip_gate_rad = math.radians(config.mag_dip_gate_deg) if (config.mag_dip_gate_deg > 0 and g_use.any()
+                                                              and yaw_mode == 0) else 0.0
+    up = np.asarray(g_ref, dtype=float) / max(float(np.linalg.norm(g_ref)), 1e-300)
+    dip_ref = np.ascontiguousarray(np.arcsin(np.clip(-(b_ref @ up) / np.maximum(np.linalg.norm(b_ref, axis=1), 1e-300),
+                                                     -1.0, 1.0)))
+    reopen_ns = int(round(config.mag_max_rejection_s * 1e9))
+    noise = (nd2, rw2, r_var, yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns)
+    dip_since: dict = {}               # hypothesis id -> start of its current run of dip rejections (ns)
+    gated_out = np.zeros(M, dtype=bool)
     # outputs start as NaN and every kernel output is checked: an epoch the kernel did not write can never
     # pass for an estimate (issue #14)
     q_out = np.full((M, 4), np.nan)
@@ -273,8 +285,11 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
         n = m1 - m
         oq, ob = np.full((n, H, 4), np.nan), np.full((n, H, 3), np.nan)
         oP, onis, oJ = np.full((n, H, 6, 6), np.nan), np.full((n, H), np.nan), np.full((n, H), np.nan)
+        og = np.zeros((n, H))
+        since = np.array([dip_since.get(int(h_id), -1) for h_id in bank.ids], dtype=np.int64)
         i, t_cur = run(gyro_t, omega, mag_t, b_meas, b_ref, m, m1, i, t_cur, bank.q, bank.b, bank.P, bank.J,
-                       *noise, oq, ob, oP, onis, oJ)
+                       *noise, since, oq, ob, oP, onis, oJ, og)
+        dip_since = {int(h_id): int(x) for h_id, x in zip(bank.ids, since)}
         i, t_cur = int(i), int(t_cur)
         _check_written(oq, ob, oP, oJ, m, (int(mag_t[m]) - int(mag_t[0])) * 1e-9)
         best = best_hypothesis(oJ)
@@ -285,6 +300,7 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
         if H > 1:
             P_out[m:m1] += hypothesis_spread(oq, ob, oJ, best)
         nis_out[m:m1] = onis[rows, best]
+        gated_out[m:m1] = og[rows, best] > 0.5
         n_alive[m:m1] = H
         best_id[m:m1] = bank.ids[best]
         if H > 1:
@@ -316,6 +332,8 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
     settled = t_rel_s >= conv if conv is not None else np.zeros(M, dtype=bool)
     counts = dict(prob.counts)
     counts["gyro_gap_restarts"] = n_restarts
+    if dip_gate_rad > 0.0:
+        counts["mag_dip_gated"] = int(gated_out.sum())
     warn = list(getattr(prob, "warnings", []))
     if n_restarts:
         warn.append(f"mekf: restarted {n_restarts} time(s) after a gyro gap: the attitude from a new alignment "
@@ -330,7 +348,7 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
         "selected_hypothesis": int(best_id[-1]),
         "hypotheses_alive_final": int(n_alive[-1]),
         "bank_events": bank.events,
-        "nis_mean_converged": float(np.mean(nis_out[settled])) if settled.any() else None,
+        "nis_mean_converged": float(np.mean(nis_out[settled & ~gated_out])) if (settled & ~gated_out).any() else None,
         "implementation": "numba" if run is run_compiled else "numpy",
         "not_modelled": _not_modelled(config),
         "ref_field_sweep_deg": frames.cone_angle_deg(prob.b_ref_T),

@@ -193,9 +193,9 @@ def replay(bank: Bank, config: EstimatorConfig, options: MEKFConfig, gyro_t, ome
     bank.q, bank.b, bank.P, bank.J = q0[None].copy(), b_sel[None].copy(), P0, np.zeros(1)
     n = m_end - m_start
     scratch = (np.empty((n, 1, 4)), np.empty((n, 1, 3)), np.empty((n, 1, 6, 6)), np.empty((n, 1)),
-               np.empty((n, 1)))
+               np.empty((n, 1)), np.empty((n, 1)))
     i_r, t_r = run(gyro_t, omega, mag_t, b_meas, b_ref, m_start, m_end, i0, int(mag_t[m_start]), bank.q, bank.b,
-                   bank.P, bank.J, *noise, *scratch)
+                   bank.P, bank.J, *noise, np.full(1, -1, dtype=np.int64), *scratch)
     bank.events.append({"t_s": (int(mag_t[m_end - 1]) - int(mag_t[0])) * 1e-9, "hypothesis": int(bank.ids[0]),
                         "action": "replayed", "epochs": int(n)})
     return int(i_r), int(t_r)

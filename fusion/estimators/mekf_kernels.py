@@ -264,9 +264,43 @@ def _update_heading(q, b, P, bm, br, r_var, enu, Rk, Hh, PHh, Kh, IKH, T):
 
 
 @maybe_njit
+def dip_off_rad(q, bm, up_ref, dip_ref_rad, Rk):
+    """|dip of the measured field below the horizontal of the predicted vertical - the reference field's dip|
+    (rad): the graph's dip test (``GraphBuilder._dip_gate``, ``gates.dip_deg``) on the filter's prediction."""
+    _quat_to_matrix_into(q, Rk)
+    s_up = 0.0
+    n_b = 0.0
+    for r in range(3):
+        up_r = Rk[0, r] * up_ref[0] + Rk[1, r] * up_ref[1] + Rk[2, r] * up_ref[2]      # R^T up_ref
+        s_up += bm[r] * up_r
+        n_b += bm[r] * bm[r]
+    s = -s_up / math.sqrt(n_b) if n_b > 0.0 else 0.0
+    s = min(1.0, max(-1.0, s))
+    return abs(math.asin(s) - dip_ref_rad)
+
+
+@maybe_njit
+def dip_gate(q, bm, g_ref, dip_ref_rad, gate_rad, reopen_ns, since, h, tm, Rk):
+    """True: the sample's dip is off by more than ``gate_rad`` (a magnetic disturbance: the update is skipped).
+    ``since[h]``: when hypothesis h's current run of rejections began (-1: none); a run longer than
+    ``reopen_ns`` (> 0) is a new field level and the samples are used again (the graph's mag_max_rejection_s)."""
+    if dip_off_rad(q, bm, g_ref, dip_ref_rad, Rk) <= gate_rad:
+        since[h] = -1
+        return False
+    if since[h] < 0:
+        since[h] = tm
+    if reopen_ns > 0 and tm - since[h] > reopen_ns:
+        since[h] = -1
+        return False
+    return True
+
+@maybe_njit
 def run_compiled(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J, nd2, rw2, r_var,
-                  yaw_mode, g_meas, g_use, g_ref, g_var, out_q, out_b, out_P, out_nis, out_J):
-    """Epochs [m0, m1) for every hypothesis in (q, b, P, J); outputs at [m - m0]. Returns (i, t_cur)."""
+                  yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, dip_since,
+                  out_q, out_b, out_P, out_nis, out_J, out_gated):
+    """Epochs [m0, m1) for every hypothesis in (q, b, P, J); outputs at [m - m0]. Returns (i, t_cur).
+    ``dip_gate_rad`` > 0 (ground, with gravity): a sample whose dip against the predicted vertical is off the
+    reference's (``dip_ref``, rad) by more than it is not used (``out_gated`` 1), per hypothesis."""
     n_hyp = q.shape[0]
     n_gyro = gyro_t.shape[0]
     Rk = np.empty((3, 3))
@@ -300,11 +334,16 @@ def run_compiled(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P,
         i = i_end
         t_cur = tm
         for h in range(n_hyp):
-            if yaw_mode > 0:
+            gated = dip_gate_rad > 0.0 and dip_gate(q[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad, reopen_ns,
+                                                    dip_since, h, tm, Rk)
+            if gated:
+                nis, logdet = 0.0, 0.0
+            elif yaw_mode > 0:
                 nis, logdet = _update_heading(q[h], b[h], P[h], b_meas[m], b_ref[m], r_var, yaw_mode == 2, Rk, Hh,
                                               PHh, Kh, IKH, T)
             else:
                 nis, logdet = _update(q[h], b[h], P[h], b_meas[m], b_ref[m], r_var, Rk, Hs, PHt, S, Si, K, IKH, T)
+            out_gated[m - m0, h] = 1.0 if gated else 0.0
             J[h] += nis + logdet
             if g_use[m]:
                 g_nis, g_logdet = _update(q[h], b[h], P[h], g_meas[m], g_ref, g_var[m], Rk, Hs, PHt, S, Si, K, IKH, T)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from fusion.estimators.jit import HAVE_NUMBA
-from fusion.estimators.mekf_kernels import SERIES_BELOW_RAD, so3_coefficients
+from fusion.estimators.mekf_kernels import SERIES_BELOW_RAD, dip_gate, so3_coefficients
 
 _EYE3 = np.eye(3)
 
@@ -146,7 +146,8 @@ def _update_heading_np(q, b, P, bm, br, r_var, enu):
 
 
 def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J, nd2, rw2, r_var,
-               yaw_mode, g_meas, g_use, g_ref, g_var, out_q, out_b, out_P, out_nis, out_J):
+               yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, dip_since,
+               out_q, out_b, out_P, out_nis, out_J, out_gated):
     """The same filter as ``run_compiled`` in numpy (the fallback and the benchmark baseline): the holds
     between two epochs are propagated together (``_propagate_interval_np``), the update is the same."""
     for m in range(m0, m1):
@@ -163,10 +164,15 @@ def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J,
                 _propagate_interval_np(q[h], b[h], P[h], omega[held], dt_k, nd2, rw2)
         i, t_cur = i_end, tm
         for h in range(q.shape[0]):
-            if yaw_mode > 0:
+            gated = dip_gate_rad > 0.0 and dip_gate(q[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad, reopen_ns,
+                                                    dip_since, h, tm, np.empty((3, 3)))
+            if gated:
+                nis, logdet = 0.0, 0.0
+            elif yaw_mode > 0:
                 nis, logdet = _update_heading_np(q[h], b[h], P[h], b_meas[m], b_ref[m], r_var, yaw_mode == 2)
             else:
                 nis, logdet = _update_np(q[h], b[h], P[h], b_meas[m], b_ref[m], r_var)
+            out_gated[m - m0, h] = 1.0 if gated else 0.0
             J[h] += nis + logdet
             if g_use[m]:
                 g_nis, g_logdet = _update_np(q[h], b[h], P[h], g_meas[m], g_ref, g_var[m])
