@@ -280,11 +280,14 @@ def dip_off_rad(q, bm, up_ref, dip_ref_rad, Rk):
 
 
 @maybe_njit
-def dip_gate(q, bm, g_ref, dip_ref_rad, gate_rad, reopen_ns, since, h, tm, Rk):
-    """True: the sample's dip is off by more than ``gate_rad`` (a magnetic disturbance: the update is skipped).
+def dip_gate(q, P, bm, g_ref, dip_ref_rad, gate_rad, reopen_ns, since, h, tm, Rk):
+    """True: the sample's dip is off by more than ``gate_rad`` plus 3 sigma of the predicted vertical (P's
+    attitude block about the two horizontal reference axes: a filter's prediction is less sure than the
+    graph's), a magnetic disturbance: the update is skipped.
     ``since[h]``: when hypothesis h's current run of rejections began (-1: none); a run longer than
     ``reopen_ns`` (> 0) is a new field level and the samples are used again (the graph's mag_max_rejection_s)."""
-    if dip_off_rad(q, bm, g_ref, dip_ref_rad, Rk) <= gate_rad:
+    tilt_var = P[0, 0] + P[1, 1] if g_ref[2] != 0.0 else P[0, 0] + P[1, 1] + P[2, 2]
+    if dip_off_rad(q, bm, g_ref, dip_ref_rad, Rk) <= gate_rad + 3.0 * math.sqrt(max(tilt_var, 0.0)):
         since[h] = -1
         return False
     if since[h] < 0:
@@ -334,8 +337,8 @@ def run_compiled(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P,
         i = i_end
         t_cur = tm
         for h in range(n_hyp):
-            gated = dip_gate_rad > 0.0 and dip_gate(q[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad, reopen_ns,
-                                                    dip_since, h, tm, Rk)
+            gated = dip_gate_rad > 0.0 and dip_gate(q[h], P[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad,
+                                                    reopen_ns, dip_since, h, tm, Rk)
             if gated:
                 nis, logdet = 0.0, 0.0
             elif yaw_mode > 0:

@@ -164,8 +164,8 @@ def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J,
                 _propagate_interval_np(q[h], b[h], P[h], omega[held], dt_k, nd2, rw2)
         i, t_cur = i_end, tm
         for h in range(q.shape[0]):
-            gated = dip_gate_rad > 0.0 and dip_gate(q[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad, reopen_ns,
-                                                    dip_since, h, tm, np.empty((3, 3)))
+            gated = dip_gate_rad > 0.0 and dip_gate(q[h], P[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad,
+                                                    reopen_ns, dip_since, h, tm, np.empty((3, 3)))
             if gated:
                 nis, logdet = 0.0, 0.0
             elif yaw_mode > 0:
