@@ -271,8 +271,10 @@ def run_stream(name: str, meas, config, speed, profile: bool) -> dict:
             "load": (load0, load1)}
 
 
-def bare_gtsam_baseline(config, n_updates: int, n_mag: int) -> dict:
-    """The bare GTSAM update of the same shape, factors made outside the timed region (module docstring)."""
+def bare_gtsam_baseline(config, n_updates: int, n_mag: int, idle_s: float = 0.0) -> dict:
+    """The bare GTSAM update of the same shape, factors made outside the timed region (module docstring);
+    ``idle_s`` > 0: the thread sleeps that long before each update, as a paced session waits for its lines
+    (the machine's idle penalty: caches and predictors are cold when the work resumes)."""
     import gtsam
 
     from factors import B, R
@@ -307,6 +309,8 @@ def bare_gtsam_baseline(config, n_updates: int, n_mag: int) -> dict:
         t = (k + 1) * config.keyframe_dt_s
         ts.insert((R(k + 1), t))
         ts.insert((B(k + 1), t))
+        if idle_s > 0:
+            time.sleep(idle_s)
         w0, c0 = time.perf_counter(), time.thread_time()
         smoother.update(g, v, ts)
         Rk = smoother.calculateEstimateRot3(R(k + 1))
@@ -365,6 +369,12 @@ def main(argv=None) -> int:
               f"MagFactor1 each, lag {config.lag_s:g} s); load average {load0:.2f} -> {_load():.2f}")
         print(f"  wall, ms p50 / p99 / max       {_pct(base['wall_s'], 1)}")
         print(f"  CPU,  ms p50 / p99 / max       {_pct(base['cpu_s'], 1)}")
+        idle = bare_gtsam_baseline(config, 400, 20, idle_s=0.05)
+        w0, w1 = np.asarray(base["wall_s"][1:]), np.asarray(idle["wall_s"][1:])
+        print(f"  the same after 50 ms idle each (a 20 Hz line's wait), wall p50 / p99 / max "
+              f"{_pct(idle['wall_s'], 1)}: {np.percentile(w1, 50) / np.percentile(w0, 50):.2f}x / "
+              f"{np.percentile(w1, 99) / np.percentile(w0, 99):.2f}x back to back (this machine's idle penalty: "
+              f"the paced session's work is inflated alike)")
     for name, (config, r) in results.items():
         n = min(len(r["lat_s"]), 2000)
         load0 = _load()
