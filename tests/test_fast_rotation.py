@@ -104,3 +104,31 @@ def test_without_the_calibration_state_a_fast_rotation_is_inconsistent(fast_log)
     # a 0.5 % scale error at 17 rad/s is a ~5 deg/s rate error: measured 3.96 deg and NEES 2,324; the bounds
     # (2.5 deg, 300) are far above what the state leaves, so the test fails if the error stops mattering
     assert acc["attitude_rms_deg"] > 2.5 and acc["nees_mean"] > 300.0, acc
+
+
+def test_the_local_fields_dip_uncertainty_is_in_the_covariance():
+    """The local field's dip is measured against the accelerometer, whose 0.05 m/s^2 residual bias (the
+    gravity windows' own error) tilts it by up to 0.3 deg for the whole log; the field factors turn the
+    estimated tilt with it. Over 120 s of fast rotation the tilt sigma fell to ~0.03 deg while that error
+    stayed: the covariance now carries the dip's sigma about the horizontal axis across the field."""
+    from fusion.constants import ACCEL_SIGMA_M_S2
+    from fusion.metrics import attitude_error_ref_rad, nees
+    meas = fast_rotation_log(duration_s=120.0)
+    run = _run(meas)
+    cfg = run.setup.config
+    dip = _model(run, "field_dip")
+    row = _model(run, "dip_reference_sigma")
+    want = math.degrees(math.hypot(math.radians(dip["sigma"]), ACCEL_SIGMA_M_S2 / 9.8125))   # g at 52.5 N
+    assert row["value"] == pytest.approx(want, rel=2e-3), (row, dip)
+    assert cfg.dip_reference_sigma_rad == pytest.approx(math.radians(row["value"]), rel=1e-9)
+    err, inside = attitude_error_ref_rad(run.dense, meas.truth)
+    e, P = err[inside], run.dense.cov_att_rad2[inside]
+    b = np.asarray(cfg.ref_field_T)
+    across = np.array([-b[1], b[0], 0.0]) / math.hypot(b[0], b[1])
+    P_without = P - cfg.dip_reference_sigma_rad ** 2 * np.outer(across, across)
+    # without the term the 0.37 deg error across the field is ~10 of its sigmas (NEES 138 measured): 30 keeps
+    # the test failing if the term stopped being needed
+    assert float(np.mean(nees(e, P_without))) > 30.0
+    # with it: 10.2 measured, 3 if consistent; the rest is the heading, 2.6x its sigma from the 0.5 uT
+    # hard-iron residual the model lacks; 15 leaves 1.5x
+    assert float(np.mean(nees(e, P))) < 15.0

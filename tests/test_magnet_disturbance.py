@@ -15,6 +15,7 @@ from fusion import api
 from fusion.estimators.mekf import MEKFConfig, run_mekf
 from fusion.estimators.problem import build_problem
 from fusion.estimators.setup import RunOptions, resolve
+from fusion.metrics import attitude_error_ref_rad
 from tests.test_fast_rotation import DECLINATION_DEG, fast_rotation_log
 
 DURATION_S, MAGNET_FROM_S, MAGNET_TO_S = 90.0, 30.0, 60.0
@@ -39,9 +40,9 @@ def magnet():
 
 
 def _errors_deg(est, meas):
-    i = np.clip(np.searchsorted(meas.truth.attitude_t_ns, est.t_ns), 0, len(meas.truth.attitude_t_ns) - 1)
-    Rt = Rotation.from_quat(meas.truth.q_ref_body_wxyz[i][:, [1, 2, 3, 0]])
-    return np.degrees((Rotation.from_quat(est.q_ref_body_wxyz[:, [1, 2, 3, 0]]) * Rt.inv()).magnitude())
+    """Error angle at each estimate against the truth slerped to its stamp (fusion.metrics)."""
+    err, inside = attitude_error_ref_rad(est, meas.truth)
+    return np.where(inside, np.degrees(np.linalg.norm(err, axis=1)), np.nan)
 
 
 def test_mekf_rejects_a_magnet_by_its_dip(magnet):
@@ -58,11 +59,11 @@ def test_mekf_rejects_a_magnet_by_its_dip(magnet):
     # in the segment the gyro carries the attitude, gravity holds the tilt: the heading drifts with the bias
     # error over 30 s of 120 deg/s turns (and the filter's ~1.3 deg outside it): measured 2.0 deg; 3 deg is
     # 3.5x below following the turned field (10.7 deg, below)
-    rms_seg = float(np.sqrt(np.mean(e[seg] ** 2)))
+    rms_seg = float(np.sqrt(np.nanmean(e[seg] ** 2)))
     assert rms_seg < 3.0, rms_seg
     cfg = run.setup.config.replace(mag_dip_gate_deg=0.0)      # the same filter without the test
     e_off = _errors_deg(run_mekf(build_problem(meas, cfg), meas, cfg), meas)
-    rms_off = float(np.sqrt(np.mean(e_off[seg] ** 2)))
+    rms_off = float(np.sqrt(np.nanmean(e_off[seg] ** 2)))
     assert rms_off > 2.0 * rms_seg and rms_off > 4.0, (rms_off, rms_seg)
 
 

@@ -111,6 +111,8 @@ class EstimatorConfig:
                                                                   # this declination (0: magnetic-north frame); None: IGRF's
     heading_reference_sigma_rad: float = 0.0                      # ground, local field: how far north may be off (the local
                                                                   # field's declination is not measurable): in the covariance
+    dip_reference_sigma_rad: float = 0.0                          # ground, local field: how far its dip (measured against the
+                                                                  # accelerometer) may be off: in the covariance across the field
     rest_detection: bool = True                                   # ground logs with an accelerometer: zero-rotation
                                                                   # factors on still intervals (factors/rest.py)
     ref_field_T: Optional[tuple] = None                           # ned/enu: a constant local reference field (x, y, z in the
@@ -160,9 +162,10 @@ class EstimatorConfig:
             if self.frame == "eci":
                 raise ConfigError("ref_field_T: a constant local field applies to the ground frames 'ned' / 'enu', "
                                   "got frame 'eci' (in orbit the field is IGRF's along the orbit)")
-        if not (self.heading_reference_sigma_rad >= 0 and math.isfinite(self.heading_reference_sigma_rad)):
-            raise ConfigError(f"heading_reference_sigma_rad: expected a finite angle >= 0, got "
-                              f"{self.heading_reference_sigma_rad!r}")
+        for name in ("heading_reference_sigma_rad", "dip_reference_sigma_rad"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ConfigError(f"{name}: expected a finite angle >= 0, got {v!r}")
         if not (self.keyframe_max_angle_rad >= 0 and math.isfinite(self.keyframe_max_angle_rad)):
             raise ConfigError(f"keyframe_max_angle_rad: expected a finite angle >= 0, got {self.keyframe_max_angle_rad!r}")
         for name in ("calib_scale_prior_sigma", "calib_misalign_prior_sigma_rad", "calib_time_offset_prior_sigma_s"):
@@ -193,13 +196,21 @@ ProgressFn = Optional[Callable[[int, int], None]]
 
 
 def with_heading_reference_sigma(est, config: EstimatorConfig):
-    """``est`` with ``config.heading_reference_sigma_rad``^2 added to its attitude covariance about the
-    vertical (reference axes; a heading reference error common to every epoch, fusion.estimators.setup),
-    the filtered estimate alike; unchanged when it is 0."""
+    """``est`` with the local reference field's direction errors, common to every epoch (fusion.estimators.setup,
+    setup_field.local_field_rows), added to its attitude covariance (reference axes), the filtered estimate
+    alike: ``config.heading_reference_sigma_rad``^2 about the vertical (its declination is not measurable) and
+    ``config.dip_reference_sigma_rad``^2 about the horizontal axis across the field (its dip, measured against
+    the accelerometer, carries the accelerometer's residual bias; the field factors turn the tilt with it).
+    Unchanged when both are 0."""
     sig = float(getattr(config, "heading_reference_sigma_rad", 0.0) or 0.0)
-    if sig <= 0.0 or est is None or config.frame == "eci":
+    sig_dip = float(getattr(config, "dip_reference_sigma_rad", 0.0) or 0.0)
+    if (sig <= 0.0 and sig_dip <= 0.0) or est is None or config.frame == "eci":
         return est
     uu = np.zeros((3, 3))
     uu[2, 2] = sig**2                   # z is the vertical in ned and enu
+    b = np.asarray(config.ref_field_T, dtype=float) if config.ref_field_T is not None else None
+    if sig_dip > 0.0 and b is not None and math.hypot(b[0], b[1]) > 0.0:
+        a = np.array([-b[1], b[0], 0.0]) / math.hypot(b[0], b[1])     # vertical x horizontal field: across it
+        uu += sig_dip**2 * np.outer(a, a)
     return dataclasses.replace(est, cov_att_rad2=est.cov_att_rad2 + uu,
                                filtered=with_heading_reference_sigma(est.filtered, config))

@@ -235,9 +235,10 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         raise ConfigError(f"field_model 'local': a constant local field applies to the ground frames ned / enu, got "
                           f"frame {frame!r}")
     if use_local:
-        ref_field, frow, fwarn, dip_spread_T, heading_sigma = local_field_rows(meas, frame, options.declination_deg,
-                                                                            over.get("gravity", True), kf_dt)
+        ref_field, frow, fwarn, dip_spread_T, heading_sigma, dip_sigma = local_field_rows(
+            meas, frame, options.declination_deg, over.get("gravity", True), kf_dt)
         over["heading_reference_sigma_rad"] = heading_sigma
+        over["dip_reference_sigma_rad"] = dip_sigma
         rows += frow
         warns += fwarn
         if departs is not None:

@@ -139,4 +139,18 @@ def local_field_rows(meas: Measurements, frame: str, declination_deg, use_gravit
     spread_T = 0.0
     if dip is not None:                 # per-sample robust spread of the dip (the median's sigma x sqrt(n))
         spread_T = lf.magnitude_T * math.radians(d[2] * math.sqrt(d[1]) / 1.2533)
-    return lf.b_ref_T, rows, warns, spread_T, heading_sigma
+    # the dip measured against the accelerometer: its residual bias (ACCEL_SIGMA_M_S2, the gravity windows'
+    # error, common to the whole log) tilts the measured vertical, and so the reference field, by up to
+    # ACCEL_SIGMA / g; the field factors then turn the estimated tilt with it, which nothing in the log can
+    # show (measured: a 0.05 m/s^2 bias left a constant 0.44 deg about east on a 300 s simulated rotation
+    # whose tilt sigma was 0.03 deg, tests/test_fast_rotation.py). Its sigma goes into the covariance.
+    dip_sigma = 0.0
+    if lf.dip_deg is not None:
+        from fusion.constants import ACCEL_SIGMA_M_S2
+        g = problem.local_gravity_m_s2(meas)
+        dip_sigma = math.hypot(math.radians(lf.dip_sigma_deg or 0.0), ACCEL_SIGMA_M_S2 / g)
+        rows.append(ModelNumber("dip_reference_sigma", math.degrees(dip_sigma), "deg",
+                                f"the measured dip's sigma and the accelerometer's residual bias ({ACCEL_SIGMA_M_S2:g} "
+                                "m/s^2 over g), common to the log: added to the attitude covariance about the "
+                                "horizontal axis across the field"))
+    return lf.b_ref_T, rows, warns, spread_T, heading_sigma, dip_sigma
