@@ -93,6 +93,10 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
             except FusionError as exc:
                 raise FusionError(f"{meas.source}: {exc}") from None
         ag["mekf_converge_time_s"] = mekf.diagnostics.get("converge_time_s")
+        if config.gyro_calibration:
+            # the MEKF has no scale / cross-axis state: where the graph needs one the two differ by its effect
+            ag["note"] = ("the MEKF has no gyro scale / cross-axis state (on in the graph here): a disagreement "
+                          "is that state's effect, not a check of it")
         s["mekf_agreement"] = ag
     with timing.phase("dense output"):
         dense = dense_estimate(est, meas, config, output_rate_hz=output_rate_hz)

@@ -384,6 +384,8 @@ def summary_rows(s: dict) -> list[tuple[str, str]]:
         rows.append(("iSAM2 vs MEKF", f"{100 * ag['fraction_within_3sigma']:.1f} % of {ag['n']} epochs within 3 combined sigma; "
                                       f"RMS {ag['rms_sigma']:.2f} sigma ({ag['rms_deg']:.3f} deg), max {ag['max_sigma']:.2f} sigma "
                                       f"({ag['max_deg']:.3f} deg) after {ag['after_s']:.0f} s"))
+        if ag.get("note"):
+            rows.append(("  note", ag["note"]))
     ref = s.get("reference")
     if ref:
         parts = []

@@ -132,3 +132,13 @@ def test_the_local_fields_dip_uncertainty_is_in_the_covariance():
     # with it: 10.2 measured, 3 if consistent; the rest is the heading, 2.6x its sigma from the 0.5 uT
     # hard-iron residual the model lacks; 15 leaves 1.5x
     assert float(np.mean(nees(e, P))) < 15.0
+
+
+def test_the_mekf_check_says_it_has_no_calibration_state(fast_log):
+    # isam2 with the state on (auto) beside an MEKF without it: they differ by the state's effect (~6 deg here),
+    # which the summary must not present as a failed check of the graph
+    from fusion.metrics import summary_rows
+    run = api.estimate(fast_log, "isam2", frame="ned", declination_deg=DECLINATION_DEG)
+    ag = run.summary["mekf_agreement"]
+    assert ag["max_sigma"] > 5.0 and "no gyro scale / cross-axis state" in ag["note"], ag
+    assert any(v == ag["note"] for _, v in summary_rows(run.summary))

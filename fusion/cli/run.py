@@ -46,7 +46,7 @@ def _cmd_run(args) -> int:
     ag = s.get("mekf_agreement")
     if ag and ag["max_sigma"] > STRICT_SIGMA:
         strict_fail = (f"{src}: iSAM2 and the MEKF disagree by up to {ag['max_sigma']:.1f} combined sigma "
-                       f"(expected <= {STRICT_SIGMA:g} with --strict)")
+                       f"(expected <= {STRICT_SIGMA:g} with --strict)" + (f"; {ag['note']}" if ag.get("note") else ""))
     with timing.phase("write"):
         api.write_fused(out, run, copy_from=src)
     s["output"] = str(out)
