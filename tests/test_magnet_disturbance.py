@@ -77,3 +77,25 @@ def test_mekf_dip_gate_numpy_equals_compiled(magnet):
     assert fast.diagnostics["counts"]["mag_dip_gated"] == slow.diagnostics["counts"]["mag_dip_gated"]
     # the same arithmetic in another order (the numpy twin propagates a hold's samples together): 1e-9 rad
     np.testing.assert_allclose(fast.q_ref_body_wxyz, slow.q_ref_body_wxyz, atol=1e-8)
+
+
+def test_live_carries_the_local_fields_reference_sigmas(tmp_path, magnet):
+    """`fusion live` adds the local field's heading / dip reference covariance to each update as `fusion run`
+    does (fusion.estimators.base.reference_field_cov_rad2): without it the live sigma about the axis across
+    the field fell to the solver's ~0.05 deg, 6x below what the dip measured against the accelerometer allows."""
+    from logs.writer import write_log
+    from fusion.estimators.base import reference_field_cov_rad2
+    meas, _ = magnet
+    path = tmp_path / "magnet.mcap"
+    write_log(path, meas)
+    live = api.live_updates(str(path), frame="ned", declination_deg=DECLINATION_DEG, duration_s=40.0)
+    cfg = live.setup.config
+    uu = reference_field_cov_rad2(cfg)
+    assert cfg.dip_reference_sigma_rad > np.radians(0.25)          # 0.05 m/s^2 over g, and the dip's own
+    b = np.asarray(cfg.ref_field_T)
+    across = np.array([-b[1], b[0], 0.0]) / np.hypot(b[0], b[1])
+    ups = [u for u in live if u.k > 0]
+    assert len(ups) > 20
+    for u in ups:
+        # the solver's own covariance is positive semi-definite: the update's is at least the reference term
+        assert across @ u.cov_att_ref_rad2 @ across >= (1.0 - 1e-9) * (across @ uu @ across)

@@ -195,22 +195,30 @@ def config_from_profiles(gyro_profile, mag_profile, gyro_rate_hz: float = 100.0,
 ProgressFn = Optional[Callable[[int, int], None]]
 
 
-def with_heading_reference_sigma(est, config: EstimatorConfig):
-    """``est`` with the local reference field's direction errors, common to every epoch (fusion.estimators.setup,
-    setup_field.local_field_rows), added to its attitude covariance (reference axes), the filtered estimate
-    alike: ``config.heading_reference_sigma_rad``^2 about the vertical (its declination is not measurable) and
-    ``config.dip_reference_sigma_rad``^2 about the horizontal axis across the field (its dip, measured against
-    the accelerometer, carries the accelerometer's residual bias; the field factors turn the tilt with it).
-    Unchanged when both are 0."""
+def reference_field_cov_rad2(config: EstimatorConfig) -> np.ndarray:
+    """(3, 3) covariance about the reference axes of the local reference field's direction errors, common to
+    every epoch (fusion.estimators.setup, setup_field.local_field_rows): ``config.heading_reference_sigma_rad``^2
+    about the vertical (its declination is not measurable) and ``config.dip_reference_sigma_rad``^2 about the
+    horizontal axis across the field (its dip, measured against the accelerometer, carries the accelerometer's
+    residual bias; the field factors turn the tilt with it). Zero in orbit or without them."""
+    uu = np.zeros((3, 3))
+    if config.frame == "eci":
+        return uu
     sig = float(getattr(config, "heading_reference_sigma_rad", 0.0) or 0.0)
     sig_dip = float(getattr(config, "dip_reference_sigma_rad", 0.0) or 0.0)
-    if (sig <= 0.0 and sig_dip <= 0.0) or est is None or config.frame == "eci":
-        return est
-    uu = np.zeros((3, 3))
     uu[2, 2] = sig**2                   # z is the vertical in ned and enu
     b = np.asarray(config.ref_field_T, dtype=float) if config.ref_field_T is not None else None
     if sig_dip > 0.0 and b is not None and math.hypot(b[0], b[1]) > 0.0:
         a = np.array([-b[1], b[0], 0.0]) / math.hypot(b[0], b[1])     # vertical x horizontal field: across it
         uu += sig_dip**2 * np.outer(a, a)
+    return uu
+
+
+def with_heading_reference_sigma(est, config: EstimatorConfig):
+    """``est`` with ``reference_field_cov_rad2(config)`` added to its attitude covariance (reference axes), the
+    filtered estimate alike; unchanged when it is zero. ``fusion live`` adds the same to each update."""
+    uu = reference_field_cov_rad2(config)
+    if est is None or not uu.any():
+        return est
     return dataclasses.replace(est, cov_att_rad2=est.cov_att_rad2 + uu,
                                filtered=with_heading_reference_sigma(est.filtered, config))

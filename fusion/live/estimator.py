@@ -50,6 +50,8 @@ class LiveEstimator:
             raise ConfigError(f"mag_reference {config.mag_reference!r}: measures the field's dip over the whole log, "
                               f"which a live stream does not have; live use needs 'igrf'")
         self.config = config if config.keyframes_per_update == 1 else config.replace(keyframes_per_update=1)
+        from fusion.estimators.base import reference_field_cov_rad2
+        self._ref_cov = reference_field_cov_rad2(self.config)
         self.estimator = estimator
         self.prob = StreamProblem(self.config)
         self.prop = self._propagator()
@@ -336,6 +338,7 @@ class LiveEstimator:
         from fusion import frames
         L = self.loop
         R, b, P, Pb, solver_s = L.filt_R[-1], L.filt_b[-1], L.filt_P[-1], L.filt_Pb[-1], L.latency_s[-1]
+        P = P + self._ref_cov              # the local field's heading / dip reference errors, as fusion run's
         for lst in (L.filt_k, L.filt_R, L.filt_b, L.filt_P, L.filt_Pb, L.latency_s):
             lst.clear()                         # bounded memory: the session keeps what it needs
         latency_s = time.perf_counter() - t_start
