@@ -129,8 +129,8 @@ def test_the_local_fields_dip_uncertainty_is_in_the_covariance():
     # without the term the 0.37 deg error across the field is ~10 of its sigmas (NEES 138 measured): 30 keeps
     # the test failing if the term stopped being needed
     assert float(np.mean(nees(e, P_without))) > 30.0
-    # with it: 10.2 measured, 3 if consistent; the rest is the heading, 2.6x its sigma from the 0.5 uT
-    # hard-iron residual the model lacks; 15 leaves 1.5x
+    # with it: 10.2 measured, 3 if consistent; the rest is mostly the heading, ~2.6x its sigma (likely the
+    # 0.5 uT hard-iron residual the model lacks; not verified); 15 leaves 1.5x
     assert float(np.mean(nees(e, P))) < 15.0
 
 
