@@ -126,6 +126,7 @@ from scipy.spatial.transform import Rotation
 from fusion import frames
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.errors import ConfigError, EstimationError
+from fusion.estimators import gates
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.problem import build_problem
 from fusion.estimators.jit import HAVE_NUMBA
@@ -243,9 +244,7 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
     # updates hold the vertical independently of the magnetometer
     dip_gate_rad = math.radians(config.mag_dip_gate_deg) if (config.mag_dip_gate_deg > 0 and g_use.any()
                                                               and yaw_mode == 0) else 0.0
-    up = np.asarray(g_ref, dtype=float) / max(float(np.linalg.norm(g_ref)), 1e-300)
-    dip_ref = np.ascontiguousarray(np.arcsin(np.clip(-(b_ref @ up) / np.maximum(np.linalg.norm(b_ref, axis=1), 1e-300),
-                                                     -1.0, 1.0)))
+    dip_ref = np.ascontiguousarray(np.radians(gates.dip_deg(b_ref, g_ref))) if dip_gate_rad > 0.0 else np.zeros(M)
     reopen_ns = int(round(config.mag_max_rejection_s * 1e9))
     noise = (nd2, rw2, r_var, yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns)
     dip_since: dict = {}               # hypothesis id -> start of its current run of dip rejections (ns)

@@ -286,7 +286,7 @@ def dip_gate(q, P, bm, g_ref, dip_ref_rad, gate_rad, reopen_ns, since, h, tm, Rk
     graph's), a magnetic disturbance: the update is skipped.
     ``since[h]``: when hypothesis h's current run of rejections began (-1: none); a run longer than
     ``reopen_ns`` (> 0) is a new field level and the samples are used again (the graph's mag_max_rejection_s)."""
-    tilt_var = P[0, 0] + P[1, 1] if g_ref[2] != 0.0 else P[0, 0] + P[1, 1] + P[2, 2]
+    tilt_var = P[0, 0] + P[1, 1]             # ned / enu (the gate's only frames): x, y are the horizontal axes
     if dip_off_rad(q, bm, g_ref, dip_ref_rad, Rk) <= gate_rad + 3.0 * math.sqrt(max(tilt_var, 0.0)):
         since[h] = -1
         return False

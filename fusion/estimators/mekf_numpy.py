@@ -150,6 +150,7 @@ def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J,
                out_q, out_b, out_P, out_nis, out_J, out_gated):
     """The same filter as ``run_compiled`` in numpy (the fallback and the benchmark baseline): the holds
     between two epochs are propagated together (``_propagate_interval_np``), the update is the same."""
+    Rk = np.empty((3, 3))                    # dip_gate's scratch
     for m in range(m0, m1):
         tm = int(mag_t[m])
         i_end = int(np.searchsorted(gyro_t, tm, side="right") - 1)
@@ -165,7 +166,7 @@ def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J,
         i, t_cur = i_end, tm
         for h in range(q.shape[0]):
             gated = dip_gate_rad > 0.0 and dip_gate(q[h], P[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad,
-                                                    reopen_ns, dip_since, h, tm, np.empty((3, 3)))
+                                                    reopen_ns, dip_since, h, tm, Rk)
             if gated:
                 nis, logdet = 0.0, 0.0
             elif yaw_mode > 0:
