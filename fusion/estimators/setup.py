@@ -29,8 +29,8 @@ from fusion.errors import ConfigError
 from fusion.estimators import noise_id
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.model_number import ModelNumber
-from fusion.estimators.setup_field import (field_departs_from_igrf, local_field_rows, model_field,
-                                           profile_mag_sigma, widen_heading_reference)
+from fusion.estimators.setup_field import (field_departs_from_igrf, gravity_window_sigma_rad, local_field_rows,
+                                           model_field, profile_mag_sigma, widen_heading_reference)
 from fusion.types import Measurements
 
 # the defaults of a sensor we do not know, where the log is too short to tell (each printed as "default")
@@ -284,8 +284,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         # the magnitude sees only the radial part of a disturbance; the dip's spread against gravity sees
         # the direction (the larger of the two, the white noise taken out)
         err = max(err_mag, math.sqrt(max(dip_spread_T**2 - white**2, 0.0)))
-        f_mag = 1e9 / float(np.median(np.diff(meas.mag_t_ns[finite]))) if finite.sum() > 2 else 1.0
-        per_kf = max(1.0, f_mag * kf_dt)
+        per_kf = _mag_samples_per_keyframe(meas, finite, kf_dt)
         mag_sigma = max(math.sqrt(white**2 + per_kf * err**2), 1e-9)
         rows.append(ModelNumber("mag_white_noise", white * 1e9, "nT", (f"noise file {options.noise_file}" if
                                 nm is not None and nm.mag_noise_sigma_T is not None else white_src),
@@ -343,13 +342,18 @@ def _aiding_sigma_rad(meas: Measurements, finite: np.ndarray, mag_sigma_T: float
     scale / cross-axis error left out of the model competes with (``_calibration``'s auto test)."""
     out = []
     if gravity:
-        out.append((ACCEL_SIGMA_M_S2 / 9.81, "the gravity window's"))
+        out.append((gravity_window_sigma_rad(meas), "the gravity window's"))
     b = np.linalg.norm(meas.b_body_T[finite], axis=1)
     if len(b) > 2 and np.median(b) > 0:
-        f_mag = 1e9 / float(np.median(np.diff(meas.mag_t_ns[finite])))
-        per_kf = max(1.0, f_mag * kf_dt_s)
+        per_kf = _mag_samples_per_keyframe(meas, finite, kf_dt_s)
         out.append((mag_sigma_T / float(np.median(b)) / math.sqrt(per_kf), "the magnetometer's"))
     return min(out) if out else (math.inf, "none")
+
+
+def _mag_samples_per_keyframe(meas: Measurements, finite: np.ndarray, kf_dt_s: float) -> float:
+    """The magnetometer samples a keyframe interval holds (at least 1), from the median sample period."""
+    f_mag = 1e9 / float(np.median(np.diff(meas.mag_t_ns[finite]))) if finite.sum() > 2 else 1.0
+    return max(1.0, f_mag * kf_dt_s)
 
 
 def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd: float, kf_dt_s: float,
@@ -371,9 +375,9 @@ def _calibration(meas: Measurements, options: RunOptions, gp, gyro_name, gyro_nd
                                                        f"much is left for the delay model's error")
     else:
         toff, toff_src = UNKNOWN_TIME_OFFSET_SIGMA_S, "default: no low-pass known (a DLPF delay or a transport lag)"
-    rms = excitation(meas)
-    need = AUTO_EXCITATION_RATIO * gyro_nd / math.sqrt(kf_dt_s)
     if options.gyro_calibration == "auto":
+        rms = excitation(meas)
+        need = AUTO_EXCITATION_RATIO * gyro_nd / math.sqrt(kf_dt_s)
         turn = scale * rms * kf_dt_s                 # the attitude a scale error leaves per keyframe, rad
         sig_aid, what = aiding
         on_noise, on_aid = scale * rms >= need, turn >= AUTO_AIDING_RATIO * sig_aid

@@ -66,13 +66,22 @@ def field_departs_from_igrf(meas: Measurements, frame: str, finite: np.ndarray, 
     return "; ".join(why) or None
 
 
+def gravity_window_sigma_rad(meas: Measurements) -> float:
+    """The tilt a gravity window's error beyond the motion leaves (rad): the accelerometer's residual bias
+    ``ACCEL_SIGMA_M_S2`` (factors/gravity.py) over the local gravity; common to the whole log."""
+    from fusion.constants import ACCEL_SIGMA_M_S2
+    from fusion.estimators import problem
+    return ACCEL_SIGMA_M_S2 / problem.local_gravity_m_s2(meas)
+
+
 def model_field(meas: Measurements, frame: str, finite: np.ndarray) -> np.ndarray:
     from fusion import field
     return field.reference_field_T(meas, frame, meas.mag_t_ns[finite])
 
 
 def local_field_rows(meas: Measurements, frame: str, declination_deg, use_gravity: bool, kf_dt_s: float):
-    """(ref_field_T tuple, ModelNumber rows, warnings): the constant local field (noise_id.local_field)."""
+    """(ref_field_T tuple, ModelNumber rows, warnings, the dip's per-sample spread T, heading reference sigma rad,
+    dip reference sigma rad): the constant local field (noise_id.local_field)."""
     from fusion.estimators import problem
     finite = np.all(np.isfinite(meas.b_body_T), axis=1)
     t, b = meas.mag_t_ns[finite], meas.b_body_T[finite]
@@ -147,8 +156,7 @@ def local_field_rows(meas: Measurements, frame: str, declination_deg, use_gravit
     dip_sigma = 0.0
     if lf.dip_deg is not None:
         from fusion.constants import ACCEL_SIGMA_M_S2
-        g = problem.local_gravity_m_s2(meas)
-        dip_sigma = math.hypot(math.radians(lf.dip_sigma_deg or 0.0), ACCEL_SIGMA_M_S2 / g)
+        dip_sigma = math.hypot(math.radians(lf.dip_sigma_deg or 0.0), gravity_window_sigma_rad(meas))
         rows.append(ModelNumber("dip_reference_sigma", math.degrees(dip_sigma), "deg",
                                 f"the measured dip's sigma and the accelerometer's residual bias ({ACCEL_SIGMA_M_S2:g} "
                                 "m/s^2 over g), common to the log: added to the attitude covariance about the "
