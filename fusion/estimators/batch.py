@@ -158,6 +158,8 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             # a second start (fusion.second_start): the first pass dead-reckons with the attitude-free bias
             bias_hat = np.tile(np.asarray(config.align_bias_rad_s, dtype=float), (K, 1))
         graph = values = opt = None
+        # the intervals' gyro for the calibration point's test (calib_point_error_rad), one builder for every pass
+        intervals = GraphBuilder(prob, config) if config.gyro_calibration else None
         for passes in range(1, MAX_BIAS_PASSES + 1):
             prob.counts = dict(counts0)
             # the previous pass's graph, initial values and optimizer freed before the next graph is built
@@ -181,7 +183,7 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
                 c_new = np.asarray(result.atVector(C(0)))
                 c_old = np.zeros_like(c_new) if calib_hat is None else calib_hat
                 ks = np.arange(K - 1)
-                stale |= bool(np.any(calib_point_error_rad(GraphBuilder(prob, config), ks, c_new,
+                stale |= bool(np.any(calib_point_error_rad(intervals, ks, c_new,
                                                            np.tile(c_old, (len(ks), 1))) > CALIB_POINT_TOL_RAD))
                 calib_hat = c_new
             if not stale:

@@ -94,6 +94,7 @@ class GraphBuilder:
         # C's linearisation point (the prior mean until a solver moves it: IncrementalGraph, batch passes)
         self.calib_hat = np.zeros(gc.CALIB_DIM)
         self.calib_cov = None        # C's newest marginal covariance (incremental solvers), for the innovation gate
+        self._window = None          # (key, window_specific_force) of the interval being built
         if config.gyro_calibration:          # compile the calibration kernels now, not in the first update
             gc.preintegrate(np.zeros((2, 3)), np.full(2, 0.01), np.zeros(3), config.gyro_noise_density_rad_s_sqrt_hz)
             if config.gyro_time_offset:
@@ -106,6 +107,18 @@ class GraphBuilder:
         if not self.config.gyro_calibration:
             return w
         return w @ gc.correction_matrix(self.calib_hat).T
+
+    def _window_specific_force(self, j: int, bias_hat, t, w):
+        """``gravity_windows.window_specific_force`` of keyframe j's window (the interval (j-1, j]), carried with
+        the calibrated rate; kept for the interval being built, whose dip gate (``_vertical_body``) and gravity
+        factor both read it."""
+        key = (j, np.asarray(bias_hat, dtype=float).tobytes(), self.calib_hat.tobytes())
+        if self._window is None or self._window[0] != key:
+            p = self.prob
+            i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
+            self._window = (key, gravity_windows.window_specific_force(self._carry_rates(w), p.accel[i0:i1], t,
+                                                                       int(p.kf_t_ns[j]), bias_hat))
+        return self._window[1]
 
     def interval_turn_rad(self, k: int) -> float:
         """How far the gyro turned over interval k (rad): what a calibration change rotates it by, per unit."""
@@ -203,8 +216,7 @@ class GraphBuilder:
         is at rest: VQF's rest thresholds). Every window with accelerometer samples is used: the motion is
         modelled, not gated (``gravity_gated`` stays 0)."""
         p = self.prob
-        i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
-        f, rate, n, spread = gravity_windows.window_specific_force(self._carry_rates(w), p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        f, rate, n, spread = self._window_specific_force(j, bias_hat, t, w)
         T = (int(p.kf_t_ns[j]) - int(p.kf_t_ns[j - 1])) * 1e-9
         if n == 0:
             p.counts["gravity_no_accel"] += 1
@@ -257,8 +269,7 @@ class GraphBuilder:
         p, cfg = self.prob, self.config
         if p.accel is None or cfg.frame not in ("ned", "enu"):
             return None
-        i0, i1 = p.kf_gyro_idx[j - 1], p.kf_gyro_idx[j]
-        f, rate, n, _ = gravity_windows.window_specific_force(self._carry_rates(w), p.accel[i0:i1], t, int(p.kf_t_ns[j]), bias_hat)
+        f, rate, n, _ = self._window_specific_force(j, bias_hat, t, w)
         if n and gravity_windows.passes_gate(f, rate, p.gravity_m_s2, cfg.gravity_gate_m_s2, cfg.gravity_max_rate_rad_s):
             return f / np.linalg.norm(f)
         return None

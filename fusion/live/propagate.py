@@ -25,7 +25,6 @@ from typing import Optional
 import numpy as np
 
 
-
 @dataclass(frozen=True)
 class SampleRows:
     """Per-sample estimates of one emission (n gyro samples, oldest first), all propagated from keyframe ``k``."""
