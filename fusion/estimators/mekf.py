@@ -263,10 +263,11 @@ def estimate_mekf(meas: Measurements, config: EstimatorConfig, progress: Progres
 
 
 def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None,
-             options: MEKFConfig = MEKFConfig()) -> Estimate:
-    """The filter on a prepared ``fusion.estimators.problem.Problem`` (what the benchmark times)."""
+             options: MEKFConfig = MEKFConfig(), start=None) -> Estimate:
+    """The filter on a prepared ``fusion.estimators.problem.Problem`` (what the benchmark times); ``start``:
+    ``free_bias_start``'s result for this problem, when the caller runs several filters on it."""
     t_start = time.perf_counter()
-    b0, Pb0, bias_start = free_bias_start(prob, meas, config)
+    b0, Pb0, bias_start = free_bias_start(prob, meas, config) if start is None else start
     bank = initial_bank(prob, meas, config, options, b0=b0, Pb=Pb0)
     run = run_compiled if (HAVE_NUMBA and options.use_numba) else run_numpy
     gyro_t = np.ascontiguousarray(prob.gyro_t_ns)

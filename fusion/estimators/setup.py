@@ -324,7 +324,22 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
                          ("mag", mag_name)) if n is None)
         warns.append(f"{meas.source}: the log names no sensor profile we have ({what}): model numbers estimated from "
                      f"the data or defaults, each with its source under 'model' in the summary")
+    if gyro_name is None and nm is None and not (ground and meas.accel_body_m_s2 is not None and config.gravity):
+        config, rows = _likelihood_rw(meas, config, rows)
     return Setup(config, tuple(rows), tuple(warns), (gyro_name, mag_name))
+
+
+def _likelihood_rw(meas: Measurements, config: EstimatorConfig, rows: list):
+    """An unnamed gyro without gravity: its bias random walk by the MEKF's innovation likelihood
+    (fusion.estimators.bias_rw), replacing the default in the config and its model row."""
+    from fusion.estimators.bias_rw import likelihood_bias_rw
+    rw, note = likelihood_bias_rw(meas, config)
+    loss = note["neighbour_loss_nats"]
+    src = (f"estimated from this log: the MEKF's innovation likelihood, best of {note['candidates']} candidates "
+           f"{note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}"
+           + (f" (the half decades beside it {loss:.3g} nats less likely)" if loss is not None else ""))
+    rows = [dataclasses.replace(r, value=rw, source=src) if r.name == "gyro_bias_random_walk" else r for r in rows]
+    return config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), rows
 
 
 def excitation(meas: Measurements) -> float:
