@@ -225,16 +225,12 @@ def free_bias_start(prob, meas: Measurements, config: EstimatorConfig):
     of the first window and its covariance widened to FREE_START_SIGMAS sigma, when there is no gravity and
     the turn-on prior is wider than that; else (None, None, note)."""
     from fusion.estimators.bias_init import attitude_free_bias
-    from fusion.second_start import WINDOW_S
+    from fusion.second_start import first_window
     if meas.accel_body_m_s2 is not None and config.frame in ("ned", "enu"):
         return None, None, {"method": "gravity alignment: the turn-on prior"}
     if config.align_bias_rad_s is not None:       # a second start's bias: the graph's, with the prior
         return np.asarray(config.align_bias_rad_s, dtype=float), None, {"method": "the second start's bias"}
-    t0 = int(prob.kf_t_ns[0])
-    gaps = sorted(getattr(prob, "gap_intervals", ()) or ())
-    t_end = min(t0 + int(WINDOW_S * 1e9), int(prob.kf_t_ns[gaps[0]]) if gaps else int(prob.kf_t_ns[-1]))
-    ig = np.nonzero(prob.gyro_t_ns <= t_end)[0]
-    im = np.nonzero((prob.mag_t_ns >= t0) & (prob.mag_t_ns <= t_end))[0]
+    ig, im = first_window(prob)
     if len(ig) < 3 or len(im) < 3:
         return None, None, {"method": "the turn-on prior (too short for an attitude-free bias)"}
     b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
@@ -243,7 +239,7 @@ def free_bias_start(prob, meas: Measurements, config: EstimatorConfig):
     sig_max = float(np.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)))
     note = {"attitude_free_bias_deg_h": [float(x) for x in np.degrees(b) * 3600.0],
             "attitude_free_sigma_max_deg_h": math.degrees(sig_max) * 3600.0,
-            "window_s": (int(prob.gyro_t_ns[ig[-1]]) - t0) * 1e-9}
+            "window_s": (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9}
     if not FREE_START_SIGMAS * sig_max < config.gyro_bias_prior_sigma_rad_s:
         note["method"] = "the turn-on prior (no wider than the attitude-free bias's sigma)"
         return None, None, note
