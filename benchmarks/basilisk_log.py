@@ -17,7 +17,7 @@ What Basilisk simulates (its own modules, not ours):
   quantisation), white rate noise 0.01 deg/s/sqrt(Hz), a turn-on bias of (+0.05, -0.07, +0.03) deg/s
   and a rate random walk of 4e-6 rad/s^2/sqrt(Hz). Basilisk's IMU error is ONE Gauss-Markov process per
   axis (x_k+1 = A x_k + P w_k, clipped at bounds; imuSensor.cpp): A = 0 makes it white noise, A = I a
-  random walk, never both. So two imuSensor instances read the same spacecraft state: one with A = 0
+  random walk, never both; A's default is 0, so the walk instance sets A = I. So two imuSensor instances read the same spacecraft state: one with A = 0
   (white noise) and the constant bias, one with A = I (the walk alone), and the gyro reading is
   ``imu_white + (imu_walk - omega_true)``. The rate is Basilisk's instantaneous omega_BN_B at the stamp.
 - ``magnetometer``: 120 nT white noise per axis (its Gauss-Markov with A = 0; Basilisk's default A = I
@@ -237,9 +237,13 @@ def simulate_basilisk(duration_s: float = 2700.0, seed: int = 1, *, field_model:
     imu.PMatrixGyro = (np.eye(3) * GYRO_NOISE_DENSITY_RAD_S_SQRT_HZ * math.sqrt(gyro_rate_hz)).tolist()
     imu.senRotBias = GYRO_TURN_ON_BIAS_RAD_S.tolist()
     imu.RNGSeed = int(seeds[0])
-    walk = imu_mod.ImuSensor()                          # the rate random walk alone (A = I, the default)
+    walk = imu_mod.ImuSensor()                          # the rate random walk alone: A = I
     walk.ModelTag = "imuWalk"
     walk.scStateInMsg.subscribeTo(sc.scStateOutMsg)
+    # set, not assumed: bsk 2.12.1's default A is ZERO (a white process). Logs written before this line had
+    # no walk at all (its white 4e-7 rad/s a sample moved the bias ~0.1 deg/h in 45 min, not ~40), and
+    # the noise file's 4e-6 described a sensor the log did not contain
+    walk.setAMatrixGyro(np.eye(3).tolist())
     walk.PMatrixGyro = (np.eye(3) * GYRO_RANDOM_WALK_RAD_S2_SQRT_HZ * math.sqrt(1.0 / gyro_rate_hz)).tolist()
     walk.setWalkBoundsGyro([GYRO_WALK_CLIP_RAD_S] * 3)
     walk.RNGSeed = int(seeds[1])

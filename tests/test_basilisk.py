@@ -93,6 +93,12 @@ def test_gyro_minus_truth_is_white_noise_about_the_truth_bias(bsk_log):
     # the bias is the sensor's turn-on bias plus a walk that stays small over 10 min (K sqrt(T) ~ 1e-4 rad/s)
     walk = tr.gyro_bias_body_rad_s - BL.GYRO_TURN_ON_BIAS_RAD_S
     assert np.abs(walk).max() < 5 * BL.GYRO_RANDOM_WALK_RAD_S2_SQRT_HZ * math.sqrt(DURATION_S)
+    # and it IS a walk of that density: increments over 1 s have variance K^2 x 1 s (1800 of them over the
+    # three axes: the variance to ~3.3 %, so 15 % is > 4 sigma). bsk's default A = 0 made it white noise of
+    # 4e-7 rad/s a sample, whose 1 s increments are 50x smaller in variance: this failed then
+    lag = int(round(1.0e9 / float(np.median(np.diff(tr.bias_t_ns)))))
+    inc = walk[lag::lag] - walk[:-lag:lag]
+    np.testing.assert_allclose(np.mean(inc ** 2) / 1.0, BL.GYRO_RANDOM_WALK_RAD_S2_SQRT_HZ ** 2, rtol=0.15)
 
 
 def test_gyro_integrated_over_each_truth_interval_gives_the_truth_rotation(bsk_log):
