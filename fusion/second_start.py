@@ -19,21 +19,10 @@ import math
 
 import numpy as np
 
-WINDOW_S = 1800.0        # the attitude-free bias over at most the first half hour (a third of an orbit)
+from fusion.estimators.bias_init import WINDOW_S  # noqa: F401  (the attitude-free bias's window)
+
 SMEAR_LIMIT_DEG = 5.0    # below: the two alignments differ by less than the alignment prior resolves
 GAIN_MIN = 0.01          # the second solution must lower the mean clipped chi-square by 1 % to be kept
-
-
-def first_window(prob) -> tuple[np.ndarray, np.ndarray]:
-    """(gyro, magnetometer) sample indices of the attitude-free bias's window: the first WINDOW_S of the log,
-    up to its first gyro gap (the MEKF's start uses the same: fusion.estimators.mekf.free_bias_start)."""
-    t0 = int(prob.kf_t_ns[0])
-    gaps = sorted(getattr(prob, "gap_intervals", ()) or ())
-    t_stop = int(prob.kf_t_ns[gaps[0]]) if gaps else int(prob.kf_t_ns[-1])
-    t_end = min(t0 + int(WINDOW_S * 1e9), t_stop)
-    ig = np.nonzero(prob.gyro_t_ns <= t_end)[0]
-    im = np.nonzero((prob.mag_t_ns >= t0) & (prob.mag_t_ns <= t_end))[0]
-    return ig, im
 
 
 def second_start(meas, config, est, estimator_fn, progress=None):
@@ -47,6 +36,7 @@ def second_start(meas, config, est, estimator_fn, progress=None):
         return est, config, None
     window_s = float(al.get("window_s") or 0.0)
     prob = build_problem(meas, config)
+    from fusion.estimators.bias_init import first_window
     ig, im = first_window(prob)
     if len(ig) < 3 or len(im) < 3:
         return est, config, None

@@ -79,3 +79,57 @@ def attitude_free_bias(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, end_
             if np.linalg.norm(step) < 1e-3 * np.sqrt(np.trace(cov)):
                 break
     return bias, cov
+
+
+WINDOW_S = 1800.0        # the attitude-free bias over at most the log's first half hour (a third of an orbit)
+
+
+def first_window(prob) -> tuple[np.ndarray, np.ndarray]:
+    """(gyro, magnetometer) sample indices of the attitude-free bias's window: the first ``WINDOW_S`` of the
+    problem, up to its first gyro gap (the second start's and ``free_bias_start``'s)."""
+    t0 = int(prob.kf_t_ns[0])
+    gaps = sorted(getattr(prob, "gap_intervals", ()) or ())
+    t_stop = int(prob.kf_t_ns[gaps[0]]) if gaps else int(prob.kf_t_ns[-1])
+    t_end = min(t0 + int(WINDOW_S * 1e9), t_stop)
+    ig = np.nonzero(prob.gyro_t_ns <= t_end)[0]
+    im = np.nonzero((prob.mag_t_ns >= t0) & (prob.mag_t_ns <= t_end))[0]
+    return ig, im
+
+
+FREE_START_SIGMAS = 10.0    # the attitude-free bias's sigma widened this much is the start's bias prior
+
+
+def free_bias_start(prob, config):
+    """(b0, Pb0, note): the bias prior of the MEKF's start without gravity (its bank).
+
+    A turn-on prior as wide as an unknown gyro's (3 deg/s) lets a filter settle where a rotation about the
+    field is traded for a wrong bias, or lock a wrong bias once a small random walk has shrunk its sigma
+    (measured on simulated orbits: the MEKF ~165 deg off).
+    When that prior is wider than ``FREE_START_SIGMAS`` sigma of the attitude-free bias of the first window
+    (``attitude_free_bias``; no attitude in it), the start takes that bias with its covariance widened to
+    ``FREE_START_SIGMAS`` sigma. A second start's bias (``config.align_bias_rad_s``, the same estimate) is the
+    mean when set. The window reaches up to 30 min past the start, so the first filtered estimates are not
+    causal (``note`` says so). Else (None, None, note): the turn-on prior.
+
+    Not used for the graph's B(0): tried (2026-12-18) with the alignment's own window (causal, so that a live
+    stream equals the log), it fixed fixed-lag on an unfiltered MEMS orbit (131 -> 0.08 deg) but its short
+    window's bias put a 300 s mpu6050 orbit 95 deg off (tests/test_second_start.py); with the 30 min
+    window a live stream could not equal the log."""
+    ig, im = first_window(prob)
+    if len(ig) < 3 or len(im) < 3:
+        return None, None, {"method": "the turn-on prior (too short for an attitude-free bias)"}
+    b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
+                                prob.b_body_T[im], prob.b_ref_T[im], config.gyro_bias_prior_sigma_rad_s,
+                                config.mag_sigma_T)
+    if config.align_bias_rad_s is not None:
+        b = np.asarray(config.align_bias_rad_s, dtype=float)
+    sig_max = float(np.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)))
+    note = {"attitude_free_bias_deg_h": [float(x) for x in np.degrees(b) * 3600.0],
+            "attitude_free_sigma_max_deg_h": float(np.degrees(sig_max)) * 3600.0,
+            "window_s": (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9}
+    if not FREE_START_SIGMAS * sig_max < config.gyro_bias_prior_sigma_rad_s:
+        note["method"] = "the turn-on prior (no wider than the attitude-free bias's sigma)"
+        return None, None, note
+    note["method"] = (f"the attitude-free bias of the first {note['window_s']:.0f} s, {FREE_START_SIGMAS:g} sigma "
+                      "as the prior (those first estimates are not causal)")
+    return b, FREE_START_SIGMAS ** 2 * cov, note

@@ -32,10 +32,11 @@ HALF = math.sqrt(10.0)
 
 def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
     """(random walk rad/s^2/sqrt(Hz), note) maximising the MEKF's innovation likelihood on ``meas``."""
-    from fusion.estimators.mekf import free_bias_start, run_mekf
+    from fusion.estimators.bias_init import free_bias_start
+    from fusion.estimators.mekf import run_mekf
     from fusion.estimators.problem import build_problem
     prob = build_problem(meas, config)
-    start = free_bias_start(prob, meas, config)
+    start = free_bias_start(prob, config)         # no gravity here (the caller's condition)
     nll: dict[float, float] = {}
 
     def score(rw: float) -> float:

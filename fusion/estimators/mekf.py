@@ -106,14 +106,12 @@ Start without truth:
   measured over 20 simulated orbits the replay cut the worst error after convergence from 5.7 to 2.2 deg.
   Outputs up to t_sel stay as the bank emitted them, so every output uses only data up to its time.
 - a wide turn-on prior (a gyro the log does not name: 3 deg/s) lets a hypothesis turned about the field
-  trade that rotation for a wrong bias: measured on simulated orbits of anonymous logs (fog-tactical,
-  mpu6050, seed 1) the bank chose a start ~165 deg off with a bias ~900 deg/h off, and stayed there. So,
-  without gravity, when the prior is wider than ``FREE_START_SIGMAS`` sigma of the attitude-free bias of
-  the log's first window (``fusion.estimators.bias_init.attitude_free_bias``, the graph's second start's
-  estimate: no attitude in it), the bank starts from that bias with its covariance widened to
-  ``FREE_START_SIGMAS`` sigma as the prior (there: 0.14 / 0.009 deg RMS). The bias at the start then uses
-  up to ``fusion.second_start.WINDOW_S`` of data: those first estimates are not causal
-  (``diagnostics['bias_start']`` says so).
+  trade that rotation for a wrong bias: measured on simulated orbits (fog-tactical and mpu6050 in logs
+  that name no sensor, mems-nodlpf named; seed 1) the bank chose a start ~165 deg off with a bias ~900
+  deg/h off, and stayed there. So, without gravity, the bank's bias prior is
+  ``fusion.estimators.bias_init.free_bias_start``'s (the attitude-free bias of the first window, 10 sigma,
+  when the turn-on prior is wider): 0.06-0.14 deg RMS there. On a whole log those first estimates then use
+  up to 30 min of later data: not causal (``diagnostics['bias_start']`` says so).
 
 ``diagnostics['converge_time_s']``: the time from the first magnetometer epoch after which the bank has
 one hypothesis left AND the largest principal attitude sigma stays below ``converge_sigma_rad`` to the
@@ -217,37 +215,6 @@ def _not_modelled(config: EstimatorConfig) -> list[str]:
 
 # ----------------------------------------------------------------------------- the estimator
 
-FREE_START_SIGMAS = 10.0    # the attitude-free bias's sigma widened this much is the bank's bias prior
-
-
-def free_bias_start(prob, meas: Measurements, config: EstimatorConfig):
-    """(b0, Pb0, note) for the bank's start (module docstring, "Start without truth"): the attitude-free bias
-    of the first window and its covariance widened to FREE_START_SIGMAS sigma, when there is no gravity and
-    the turn-on prior is wider than that; else (None, None, note)."""
-    from fusion.estimators.bias_init import attitude_free_bias
-    from fusion.second_start import first_window
-    if meas.accel_body_m_s2 is not None and config.frame in ("ned", "enu"):
-        return None, None, {"method": "gravity alignment: the turn-on prior"}
-    if config.align_bias_rad_s is not None:       # a second start's bias: the graph's, with the prior
-        return np.asarray(config.align_bias_rad_s, dtype=float), None, {"method": "the second start's bias"}
-    ig, im = first_window(prob)
-    if len(ig) < 3 or len(im) < 3:
-        return None, None, {"method": "the turn-on prior (too short for an attitude-free bias)"}
-    b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
-                                prob.b_body_T[im], prob.b_ref_T[im], config.gyro_bias_prior_sigma_rad_s,
-                                config.mag_sigma_T)
-    sig_max = float(np.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)))
-    note = {"attitude_free_bias_deg_h": [float(x) for x in np.degrees(b) * 3600.0],
-            "attitude_free_sigma_max_deg_h": math.degrees(sig_max) * 3600.0,
-            "window_s": (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9}
-    if not FREE_START_SIGMAS * sig_max < config.gyro_bias_prior_sigma_rad_s:
-        note["method"] = "the turn-on prior (no wider than the attitude-free bias's sigma)"
-        return None, None, note
-    note["method"] = (f"the attitude-free bias of the first {note['window_s']:.0f} s, {FREE_START_SIGMAS:g} sigma "
-                      "as the prior (those first estimates are not causal)")
-    return b, FREE_START_SIGMAS ** 2 * cov, note
-
-
 def estimate_mekf(meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None,
                   options: MEKFConfig = MEKFConfig()) -> Estimate:
     """MEKF over the whole log; one Estimate row per used magnetometer epoch (module docstring)."""
@@ -261,9 +228,13 @@ def estimate_mekf(meas: Measurements, config: EstimatorConfig, progress: Progres
 def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None,
              options: MEKFConfig = MEKFConfig(), start=None) -> Estimate:
     """The filter on a prepared ``fusion.estimators.problem.Problem`` (what the benchmark times); ``start``:
-    ``free_bias_start``'s result for this problem, when the caller runs several filters on it."""
+    ``bias_init.free_bias_start``'s result for this problem, when the caller runs several filters on it."""
+    from fusion.estimators.bias_init import free_bias_start
     t_start = time.perf_counter()
-    b0, Pb0, bias_start = free_bias_start(prob, meas, config) if start is None else start
+    if start is None:
+        start = (None, None, {"method": "gravity alignment: the turn-on prior"}) if (
+            meas.accel_body_m_s2 is not None and config.frame in ("ned", "enu")) else free_bias_start(prob, config)
+    b0, Pb0, bias_start = start
     bank = initial_bank(prob, meas, config, options, b0=b0, Pb=Pb0)
     run = run_compiled if (HAVE_NUMBA and options.use_numba) else run_numpy
     gyro_t = np.ascontiguousarray(prob.gyro_t_ns)
