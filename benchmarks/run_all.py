@@ -39,6 +39,8 @@ BENCHMARKS: dict[str, tuple[list[str], list[str] | None, bool]] = {
     "bench_end_to_end.py": ([], ["--quick"], True),
     # issues #17 / #18: fusion live's update latency, 20 Hz serial board and --speed max, beside bare GTSAM
     "bench_live_latency.py": ([], ["--serial-s", "120", "--orbit-s", "300"], False),
+    # issue #16: logs that name no sensor against the true profile, each new gyro profile in orbit and handheld
+    "bench_unknown_sensor.py": ([], ["--quick"], True),
 }
 FULL_TIMEOUT_S = 3 * 3600.0
 QUICK_TIMEOUT_S = 170.0
