@@ -29,3 +29,19 @@ def test_an_unnamed_gyro_in_orbit_gets_its_random_walk_from_the_data(gyro, rw_tr
 def test_a_ground_log_with_gravity_keeps_the_default_random_walk():
     run = estimate(simulate("handheld", duration_s=20.0, seed=4, anonymous=True), "isam2", check=False, frame="enu")
     assert _rw_row(run).source.startswith("default"), _rw_row(run)
+
+
+def test_fixed_lag_on_an_unnamed_tactical_gyro_resolves_its_prior_before_marginalising():
+    # 900 s, seed 3: with the 10 s lag the first linearisations about a bias from a 3 deg/s prior were
+    # marginalised and frozen, and the small random walk the likelihood finds could not undo them:
+    # 0.26 deg RMS with NEES 156 (a confident wrong answer). The default for such a log is 30 s
+    meas = simulate("orbit", duration_s=900.0, seed=3, gyro_profile="fog-tactical", anonymous=True)
+    run = estimate(meas, "fixed-lag", check=False)
+    row = next(m for m in run.summary["model"] if m["name"] == "fixed_lag_window")
+    assert row["value"] == 30.0 and row["source"].startswith("default for a gyro the log does not name"), row
+    acc = run.summary["accuracy_per_sample"]
+    # named (true profile, 10 s lag): 0.041 deg; measured here 0.026; 0.08 is 2x the named and 3x below the lock
+    assert acc["attitude_rms_deg"] < 0.08, acc
+    assert acc["nees_mean"] < 10.0, acc            # 3 dof: measured 4.6; the frozen lock was 156
+    given = estimate(meas, "fixed-lag", check=False, lag_s=10.0)      # --lag is the user's: kept
+    assert not any(m["name"] == "fixed_lag_window" for m in given.summary["model"])

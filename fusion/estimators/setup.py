@@ -36,6 +36,7 @@ from fusion.types import Measurements
 # the defaults of a sensor we do not know, where the log is too short to tell (each printed as "default")
 UNKNOWN_GYRO_DENSITY_RAD_S_SQRT_HZ = math.radians(0.005)   # a consumer MEMS gyro (MPU6050 / BMI160 class)
 UNKNOWN_BIAS_RW_RAD_S2_SQRT_HZ = 2e-5                      # a consumer MEMS gyro's rate random walk
+UNKNOWN_NO_GRAVITY_LAG_S = 30.0                           # fixed-lag window for an unnamed gyro without gravity
 UNKNOWN_MAG_SIGMA_T = 200e-9                               # a consumer magnetometer (HMC5883L / AK09911 class)
 UNKNOWN_BIAS_PRIOR_RAD_S = math.radians(3.0)   # consumer MEMS datasheets: zero-rate offset up to +-5 deg/s (a phone: 4)
 UNKNOWN_BIAS_PRIOR_SOURCE = ("default: an unknown MEMS gyro's turn-on spread (datasheets: zero-rate offset up to "
@@ -326,6 +327,16 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
                      f"the data or defaults, each with its source under 'model' in the summary")
     if gyro_name is None and nm is None and not (ground and meas.accel_body_m_s2 is not None and config.gravity):
         config, rows = _likelihood_rw(meas, config, rows)
+        if options.lag_s is None:
+            # the fixed-lag window must outlast the resolution of a turn-on prior 30x a named MEMS gyro's:
+            # marginalised sooner, its first linearisations freeze a wrong bias that a small random walk then
+            # cannot undo (900 s simulated orbits that name no gyro, seed 3, lag 10 -> 30 s: fog-tactical 0.26
+            # deg NEES 156 -> 0.026 deg NEES 4.6; mems-nodlpf 132 deg (the mirror) -> 0.092; mpu6050 0.171 ->
+            # 0.125; update p99 0.65 -> 1.3 ms). With gravity the tilt and the bias along it come at once
+            config = config.replace(lag_s=UNKNOWN_NO_GRAVITY_LAG_S)
+            rows.append(ModelNumber("fixed_lag_window", UNKNOWN_NO_GRAVITY_LAG_S, "s", "default for a gyro the log "
+                                    "does not name, without gravity: long enough to resolve its wide turn-on prior "
+                                    "before its states are marginalised (fixed-lag and fusion live; --lag sets it)"))
     return Setup(config, tuple(rows), tuple(warns), (gyro_name, mag_name))
 
 
