@@ -9,8 +9,9 @@ The random walk is a hyper-parameter of the filter's model, and the prediction-e
 likelihood: the MEKF (``fusion.estimators.mekf``) accumulates J = sum(y^T S^-1 y + log det S) over its
 magnetometer innovations, which is -2 log p(data | model) up to a constant. It is run on the log for each
 candidate of a grid (decades 1e-9 .. 1e-3, then the half decades beside the best) with the same start, and
-the candidate with the smallest J is taken (maximum likelihood; ``note`` gives the grid and how many nats
-the neighbours lose, the resolution of the choice).
+the candidate with the smallest J is taken (maximum likelihood; ``note`` gives the grid, how many nats the
+neighbours lose and the candidates within 1.92 nats of the best: a ~95 % likelihood interval, which reaches
+the grid's floor when the log cannot tell a small walk from none).
 
 Only where the MEKF's model is the graph's: without gravity (orbit, or a ground log without an
 accelerometer), where both are the gyro and the field with the same noises. On the ground the graph's
@@ -54,7 +55,12 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
     i = grid.index(best)
     # J is twice the negative log-likelihood: a neighbour's loss in nats is half its J difference
     lose = [0.5 * (nll[grid[j]] - nll[best]) for j in (i - 1, i + 1) if 0 <= j < len(grid)]
-    note = {"candidates": len(grid), "grid_rad_s2_sqrt_hz": grid,
-            "nll_rel_nats": [0.5 * (nll[r] - nll[best]) for r in grid],
-            "neighbour_loss_nats": min(lose) if lose else None, "start": start[2].get("method")}
+    rel = [0.5 * (nll[r] - nll[best]) for r in grid]
+    inside = [r for r, d in zip(grid, rel) if d <= INTERVAL_NATS]
+    note = {"candidates": len(grid), "grid_rad_s2_sqrt_hz": grid, "nll_rel_nats": rel,
+            "neighbour_loss_nats": min(lose) if lose else None, "interval_rad_s2_sqrt_hz": [min(inside), max(inside)],
+            "start": start[2].get("method")}
     return best, note
+
+
+INTERVAL_NATS = 1.92     # a one-parameter likelihood ratio interval of ~95 % (chi-square(1) 3.84 / 2)

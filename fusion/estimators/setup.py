@@ -345,10 +345,12 @@ def _likelihood_rw(meas: Measurements, config: EstimatorConfig, rows: list):
     (fusion.estimators.bias_rw), replacing the default in the config and its model row."""
     from fusion.estimators.bias_rw import likelihood_bias_rw
     rw, note = likelihood_bias_rw(meas, config)
-    loss = note["neighbour_loss_nats"]
+    lo, hi = note["interval_rad_s2_sqrt_hz"]
+    floor = " (the log cannot tell it from none)" if lo <= note["grid_rad_s2_sqrt_hz"][0] else ""
+    interval = ("~95 % interval within the grid's half decade beside it" if lo == hi
+                else f"~95 % interval {lo:.1e}-{hi:.1e}{floor}")
     src = (f"estimated from this log: the MEKF's innovation likelihood, best of {note['candidates']} candidates "
-           f"{note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}"
-           + (f" (the half decades beside it {loss:.3g} nats less likely)" if loss is not None else ""))
+           f"{note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}; {interval}")
     rows = [dataclasses.replace(r, value=rw, source=src) if r.name == "gyro_bias_random_walk" else r for r in rows]
     return config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), rows
 
