@@ -28,7 +28,7 @@ GAIN_MIN = 0.01          # the second solution must lower the mean clipped chi-s
 def second_start(meas, config, est, estimator_fn, progress=None):
     """(estimate, config, note): the estimate kept, the configuration that made it, and what was tried
     (None when no second start was needed)."""
-    from fusion.estimators.bias_init import attitude_free_bias
+    from fusion.estimators.bias_init import window_bias
     from fusion.estimators.problem import build_problem
     from fusion.fit_check import magnetometer_fit
     al = est.diagnostics.get("alignment") or {}
@@ -36,13 +36,10 @@ def second_start(meas, config, est, estimator_fn, progress=None):
         return est, config, None
     window_s = float(al.get("window_s") or 0.0)
     prob = build_problem(meas, config)
-    from fusion.estimators.bias_init import first_window
-    ig, im = first_window(prob)
-    if len(ig) < 3 or len(im) < 3:
+    wb = window_bias(prob, config)
+    if wb is None:
         return est, config, None
-    b_free, _ = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]),
-                                   prob.mag_t_ns[im], prob.b_body_T[im], prob.b_ref_T[im],
-                                   config.gyro_bias_prior_sigma_rad_s, config.mag_sigma_T)
+    b_free = wb[0]
     smear_deg = math.degrees(float(np.linalg.norm(b_free)) * window_s)
     note = {"attitude_free_bias_deg_h": [float(x) for x in np.degrees(b_free) * 3600.0],
             "alignment_smear_deg": smear_deg, "tried": smear_deg > SMEAR_LIMIT_DEG}

@@ -12,14 +12,15 @@ def _rw_row(run):
     return next(m for m in run.setup.model if m.name == "gyro_bias_random_walk")
 
 
-@pytest.mark.parametrize("gyro, rw_true, lo, hi", [("fog-tactical", 5e-9, 1e-9, 1e-7), ("mpu6050", 1e-6, 1e-7, 1e-5)])
+# fog-tactical: 10 min cannot tell its 5e-9 walk from none (the likelihood's interval reaches the grid's 1e-9
+# floor), so only the upper end tests it: within the half decade above its hour's choice (1e-8), 600x below
+# the 2e-5 default; mpu6050: a decade either side of its 1e-6
+@pytest.mark.parametrize("gyro, rw_true, lo, hi", [("fog-tactical", 5e-9, 1e-9, 3.2e-8), ("mpu6050", 1e-6, 1e-7, 1e-5)])
 def test_an_unnamed_gyro_in_orbit_gets_its_random_walk_from_the_data(gyro, rw_true, lo, hi):
     named = estimate(simulate("orbit", duration_s=600.0, seed=1, gyro_profile=gyro), "isam2", check=False)
     anon = estimate(simulate("orbit", duration_s=600.0, seed=1, gyro_profile=gyro, anonymous=True), "isam2", check=False)
     row = _rw_row(anon)
     assert row.source.startswith("estimated from this log: the MEKF's innovation likelihood"), row
-    # within a decade of the truth either way (the grid's half decades; 10 min cannot resolve a FOG's walk
-    # below ~1e-8, so its band reaches the floor), and never the 2e-5 default
     assert lo <= row.value <= hi, (row.value, rw_true)
     # the goal: within 1.2x of the same log run with the true model (measured 1.09 / 1.12 here)
     a, n = anon.summary["accuracy_per_sample"], named.summary["accuracy_per_sample"]

@@ -126,7 +126,7 @@ def add_parser(sub) -> None:
     s.add_argument("--speed", default="1", help="replay speed, x real time, or 'max' (default 1)")
     s.add_argument("--estimator", default="fixed-lag", choices=list(LIVE_ESTIMATORS),
                    help="fixed-lag (bounded memory, default) | isam2 (full history: grows)")
-    s.add_argument("--lag", type=float, default=None, help="fixed-lag window, s (default 10)")
+    s.add_argument("--lag", type=float, default=None, help="fixed-lag window, s (default 10; 30 for a gyro the log does not name, without gravity)")
     s.add_argument("--keyframe-dt", type=float, default=None,
                    help="keyframe spacing, s (default 1; the magnetometer period gives an update per epoch)")
     s.add_argument("--duration", type=float, default=None, help="stop after S seconds of stream")

@@ -15,7 +15,7 @@ def add_estimation_options(s) -> None:
     s.add_argument("--gyro", default=None, help="gyro profile for the noise model (default: the log's, else mpu6050)")
     s.add_argument("--mag", default=None, help="magnetometer profile (default: the log's, else hmc5883l)")
     s.add_argument("--keyframe-dt", type=float, default=None, help="keyframe spacing, s (default 1)")
-    s.add_argument("--lag", type=float, default=None, help="fixed-lag window, s (default 10)")
+    s.add_argument("--lag", type=float, default=None, help="fixed-lag window, s (default 10; 30 for a gyro the log does not name, without gravity)")
     s.add_argument("--keyframe-max-angle", type=float, default=None, metavar="DEG",
                    help="also place a keyframe when the gyro turned this far since the last (graph estimators "
                         "in memory; default: by time only)")

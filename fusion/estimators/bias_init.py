@@ -99,37 +99,67 @@ def first_window(prob) -> tuple[np.ndarray, np.ndarray]:
 FREE_START_SIGMAS = 10.0    # the attitude-free bias's sigma widened this much is the start's bias prior
 
 
+def window_bias(prob, config):
+    """(bias, covariance) of ``attitude_free_bias`` over ``first_window``, or None when the window holds fewer
+    than three gyro or magnetometer samples (the second start's and ``free_bias_start``'s one estimate)."""
+    ig, im = first_window(prob)
+    if len(ig) < 3 or len(im) < 3:
+        return None
+    # one run asks up to three times on problems built from the same data (setup's random walk, the second
+    # start, the MEKF check beside isam2): ~0.3-0.5 s each on 30 min of 100 Hz gyro. The key is the window's
+    # stamps, sizes, a sample of its values and the two numbers the estimate uses
+    key = (int(prob.kf_t_ns[0]), int(prob.gyro_t_ns[ig[-1]]), len(ig), len(im), int(prob.mag_t_ns[im[-1]]),
+           float(np.sum(prob.omega[ig[::101]])), float(np.sum(prob.b_body_T[im[::11]])),
+           float(np.sum(prob.b_ref_T[im[::11]])), float(config.gyro_bias_prior_sigma_rad_s), float(config.mag_sigma_T))
+    hit = _WINDOW_BIAS_CACHE.get(key)
+    if hit is None:
+        b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
+                                    prob.b_body_T[im], prob.b_ref_T[im], config.gyro_bias_prior_sigma_rad_s,
+                                    config.mag_sigma_T)
+        hit = (b, cov, (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9)
+        if len(_WINDOW_BIAS_CACHE) >= 4:
+            _WINDOW_BIAS_CACHE.pop(next(iter(_WINDOW_BIAS_CACHE)))
+        _WINDOW_BIAS_CACHE[key] = hit
+    return hit[0].copy(), hit[1].copy(), hit[2]
+
+
+_WINDOW_BIAS_CACHE: dict = {}    # the last four window_bias results (oldest first)
+
+
 def free_bias_start(prob, config):
     """(b0, Pb0, note): the bias prior of the MEKF's start without gravity (its bank).
 
-    A turn-on prior as wide as an unknown gyro's (3 deg/s) lets a filter settle where a rotation about the
-    field is traded for a wrong bias, or lock a wrong bias once a small random walk has shrunk its sigma
-    (measured on simulated orbits: the MEKF ~165 deg off).
-    When that prior is wider than ``FREE_START_SIGMAS`` sigma of the attitude-free bias of the first window
-    (``attitude_free_bias``; no attitude in it), the start takes that bias with its covariance widened to
-    ``FREE_START_SIGMAS`` sigma. A second start's bias (``config.align_bias_rad_s``, the same estimate) is the
-    mean when set. The window reaches up to 30 min past the start, so the first filtered estimates are not
-    causal (``note`` says so). Else (None, None, note): the turn-on prior.
+    A turn-on prior as wide as an unknown gyro's (3 deg/s) lets the bank settle where a rotation about the
+    field is traded for a wrong bias (measured on simulated orbits: ~165 deg off). When that prior is wider
+    than ``FREE_START_SIGMAS`` sigma of the attitude-free bias of the first window (``window_bias``; no
+    attitude in it), the start takes that bias with its covariance widened to ``FREE_START_SIGMAS`` sigma.
+    The window reaches up to 30 min past the start, so the first filtered estimates are not causal (``note``
+    says so). A second start's bias (``config.align_bias_rad_s``, the graph's estimate of the same window) is
+    the mean whenever it is set, with the turn-on prior when that is the narrower. Else (None, None, note):
+    zero and the turn-on prior.
 
     Not used for the graph's B(0): tried (2026-12-18) with the alignment's own window (causal, so that a live
     stream equals the log), it fixed fixed-lag on an unfiltered MEMS orbit (131 -> 0.08 deg) but its short
-    window's bias put a 300 s mpu6050 orbit 95 deg off (tests/test_second_start.py); with the 30 min
-    window a live stream could not equal the log."""
-    ig, im = first_window(prob)
-    if len(ig) < 3 or len(im) < 3:
-        return None, None, {"method": "the turn-on prior (too short for an attitude-free bias)"}
-    b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
-                                prob.b_body_T[im], prob.b_ref_T[im], config.gyro_bias_prior_sigma_rad_s,
-                                config.mag_sigma_T)
-    if config.align_bias_rad_s is not None:
-        b = np.asarray(config.align_bias_rad_s, dtype=float)
+    window's bias put a 300 s mpu6050 orbit 95 deg off (tests/test_second_start.py); with the 30 min window a
+    live stream could not equal the log (the 30 s fixed-lag window of an unnamed gyro, fusion.estimators.setup,
+    fixed that case instead)."""
+    given = None if config.align_bias_rad_s is None else np.asarray(config.align_bias_rad_s, dtype=float)
+    wb = window_bias(prob, config)
+    if wb is None:
+        return given, None, {"method": ("the second start's bias, the turn-on prior" if given is not None else
+                                        "the turn-on prior (too short for an attitude-free bias)")}
+    b, cov, window_s = wb
+    if given is not None:
+        b = given
     sig_max = float(np.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)))
-    note = {"attitude_free_bias_deg_h": [float(x) for x in np.degrees(b) * 3600.0],
-            "attitude_free_sigma_max_deg_h": float(np.degrees(sig_max)) * 3600.0,
-            "window_s": (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9}
+    note = {("second_start_bias_deg_h" if given is not None else "attitude_free_bias_deg_h"):
+            [float(x) for x in np.degrees(b) * 3600.0],
+            "attitude_free_sigma_max_deg_h": float(np.degrees(sig_max)) * 3600.0, "window_s": window_s,
+            "t0_ns": int(prob.kf_t_ns[0])}
+    what = "the second start's bias" if given is not None else f"the attitude-free bias of the first {window_s:.0f} s"
     if not FREE_START_SIGMAS * sig_max < config.gyro_bias_prior_sigma_rad_s:
-        note["method"] = "the turn-on prior (no wider than the attitude-free bias's sigma)"
-        return None, None, note
-    note["method"] = (f"the attitude-free bias of the first {note['window_s']:.0f} s, {FREE_START_SIGMAS:g} sigma "
-                      "as the prior (those first estimates are not causal)")
+        note["method"] = (f"{what}, the turn-on prior (narrower than {FREE_START_SIGMAS:g} sigma)" if given is not None
+                          else "the turn-on prior (no wider than the attitude-free bias's sigma)")
+        return given, None, note
+    note["method"] = f"{what}, {FREE_START_SIGMAS:g} sigma as the prior (those first estimates are not causal)"
     return b, FREE_START_SIGMAS ** 2 * cov, note

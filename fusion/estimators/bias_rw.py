@@ -14,7 +14,9 @@ neighbours lose and the candidates within 1.92 nats of the best: a ~95 % likelih
 the grid's floor when the log cannot tell a small walk from none).
 
 Only where the MEKF's model is the graph's: without gravity (orbit, or a ground log without an
-accelerometer), where both are the gyro and the field with the same noises. On the ground the graph's
+accelerometer) and without the graph's gyro calibration state (scale, cross-axis, time offset: the MEKF has
+none, and would take their effect for a faster walk), where both are the gyro and the field with the same
+noises. On the ground the graph's
 gravity model (velocity states, factors/gravity.py) is not the MEKF's (one direction per epoch), so the
 filter's likelihood would judge another model; there the default stays (printed as such). A turn-on
 prior as wide as an unknown gyro's used to send the MEKF into a wrong basin at small random walks (its
@@ -29,10 +31,12 @@ import numpy as np
 
 DECADES = tuple(10.0 ** e for e in range(-9, -2))      # 1e-9 .. 1e-3 rad/s^2/sqrt(Hz)
 HALF = math.sqrt(10.0)
+INTERVAL_NATS = 1.92     # a one-parameter likelihood ratio interval of ~95 % (chi-square(1) 3.84 / 2)
 
 
 def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
     """(random walk rad/s^2/sqrt(Hz), note) maximising the MEKF's innovation likelihood on ``meas``."""
+    from fusion.errors import EstimationError
     from fusion.estimators.bias_init import free_bias_start
     from fusion.estimators.mekf import run_mekf
     from fusion.estimators.problem import build_problem
@@ -42,8 +46,11 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
 
     def score(rw: float) -> float:
         if rw not in nll:
-            est = run_mekf(prob, meas, config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), start=start)
-            nll[rw] = float(est.diagnostics["nll"])
+            try:
+                est = run_mekf(prob, meas, config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), start=start)
+                nll[rw] = float(est.diagnostics["nll"])
+            except EstimationError:       # a candidate the filter cannot run with is the least likely
+                nll[rw] = math.inf
         return nll[rw]
 
     best = min(DECADES, key=score)
@@ -62,5 +69,3 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
             "start": start[2].get("method")}
     return best, note
 
-
-INTERVAL_NATS = 1.92     # a one-parameter likelihood ratio interval of ~95 % (chi-square(1) 3.84 / 2)

@@ -229,13 +229,23 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
              options: MEKFConfig = MEKFConfig(), start=None) -> Estimate:
     """The filter on a prepared ``fusion.estimators.problem.Problem`` (what the benchmark times); ``start``:
     ``bias_init.free_bias_start``'s result for this problem, when the caller runs several filters on it."""
-    from fusion.estimators.bias_init import free_bias_start
     t_start = time.perf_counter()
-    if start is None:
-        start = (None, None, {"method": "gravity alignment: the turn-on prior"}) if (
-            meas.accel_body_m_s2 is not None and config.frame in ("ned", "enu")) else free_bias_start(prob, config)
-    b0, Pb0, bias_start = start
-    bank = initial_bank(prob, meas, config, options, b0=b0, Pb=Pb0)
+    bank = initial_bank(prob, meas, config, options)
+    t_free = 0.0
+    if bank.method == "triad-gravity-mag":          # gravity: one filter from TRIAD, the turn-on prior
+        b0, Pb0, bias_start = None, None, {"method": "gravity alignment (TRIAD): the turn-on prior"}
+    else:                                          # the bank about the field: its bias start (bias_init)
+        if start is None:
+            from fusion.estimators.bias_init import free_bias_start
+            t0 = time.perf_counter()
+            start = free_bias_start(prob, config)
+            t_free = time.perf_counter() - t0
+        elif start[2].get("t0_ns", int(prob.kf_t_ns[0])) != int(prob.kf_t_ns[0]):
+            raise ValueError("run_mekf: the given start was computed on another problem (its first keyframe differs)")
+        b0, Pb0, bias_start = start
+        if b0 is not None or Pb0 is not None:
+            bank = initial_bank(prob, meas, config, options, b0=b0, Pb=Pb0)
+        bias_start = dict(bias_start, time_s=t_free)
     run = run_compiled if (HAVE_NUMBA and options.use_numba) else run_numpy
     gyro_t = np.ascontiguousarray(prob.gyro_t_ns)
     omega = np.ascontiguousarray(prob.omega, dtype=float)
@@ -279,10 +289,12 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
     restart_at = [int(r) for r in gap_restart_epochs(prob, mag_t)]
     n_restarts = len(restart_at)
     seg_m0, seg_i0, seg_Pb = 0, i0, Pb0         # the replay's bias prior: the start's
+    nll_before = 0.0                            # the scores of the segments before the last gap restart
     first_method = bank.method
     while m < M:
         if restart_at and m == restart_at[0]:
             restart_at.pop(0)
+            nll_before += float(np.min(bank.J))        # the segment's score (the restart starts J at zero)
             bank = restart_after_gap(bank, prob, meas, config, options, mag_t, m, rw2)
             i, t_cur = int(np.searchsorted(gyro_t, mag_t[m], side="right") - 1), int(mag_t[m])
             seg_m0, seg_i0, seg_Pb = m, i, bank.P[0, 3:, 3:].copy()
@@ -364,11 +376,11 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
         "implementation": "numba" if run is run_compiled else "numpy",
         "not_modelled": _not_modelled(config),
         "ref_field_sweep_deg": frames.cone_angle_deg(prob.b_ref_T),
-        "filter_time_s": time.perf_counter() - t_start,
+        "filter_time_s": time.perf_counter() - t_start - t_free,     # the bias start's own time is in bias_start
         "bias_start": bias_start,
-        # the selected hypothesis' innovation negative log-likelihood, 2x and without the constant: the sum of
-        # NIS + log det S over its epochs (the bank's own score; since the replay, or the last gap restart)
-        "nll": float(np.min(bank.J)),
+        # the innovation negative log-likelihood, 2x and without the constant: the sum of NIS + log det S over
+        # the selected hypothesis' epochs (the bank's own score, since the replay), summed over gap segments
+        "nll": nll_before + float(np.min(bank.J)),
     }
     return Estimate(estimator="mekf", frame=config.frame, t_ns=mag_t.astype(np.int64),
                     q_ref_body_wxyz=frames.rotation_to_quat_wxyz(R_out), gyro_bias_body_rad_s=b_out,

@@ -325,8 +325,10 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
                          ("mag", mag_name)) if n is None)
         warns.append(f"{meas.source}: the log names no sensor profile we have ({what}): model numbers estimated from "
                      f"the data or defaults, each with its source under 'model' in the summary")
-    if gyro_name is None and nm is None and not (ground and meas.accel_body_m_s2 is not None and config.gravity):
+    no_gravity = not (ground and meas.accel_body_m_s2 is not None and config.gravity)
+    if gyro_name is None and nm is None and no_gravity and not config.gyro_calibration:
         config, rows = _likelihood_rw(meas, config, rows)
+    if gyro_name is None and nm is None and no_gravity:
         if options.lag_s is None:
             # the fixed-lag window must outlast the resolution of a turn-on prior 30x a named MEMS gyro's:
             # marginalised sooner, its first linearisations freeze a wrong bias that a small random walk then
