@@ -84,31 +84,36 @@ def attitude_free_bias(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, end_
 WINDOW_S = 1800.0        # the attitude-free bias over at most the log's first half hour (a third of an orbit)
 
 
-def first_window(prob) -> tuple[np.ndarray, np.ndarray]:
-    """(gyro, magnetometer) sample indices of the attitude-free bias's window: the first ``WINDOW_S`` of the
-    problem, up to its first gyro gap (the second start's and ``free_bias_start``'s)."""
+def first_window(prob, window_s: float = WINDOW_S) -> tuple[np.ndarray, np.ndarray]:
+    """(gyro, magnetometer) sample indices of the attitude-free bias's window: the first ``window_s`` of the
+    problem, up to its first gyro gap (the second start's ``WINDOW_S``; ``free_bias_start``'s
+    ``START_WINDOW_S``)."""
     t0 = int(prob.kf_t_ns[0])
     gaps = sorted(getattr(prob, "gap_intervals", ()) or ())
     t_stop = int(prob.kf_t_ns[gaps[0]]) if gaps else int(prob.kf_t_ns[-1])
-    t_end = min(t0 + int(WINDOW_S * 1e9), t_stop)
+    t_end = min(t0 + int(window_s * 1e9), t_stop)
     ig = np.nonzero(prob.gyro_t_ns <= t_end)[0]
     im = np.nonzero((prob.mag_t_ns >= t0) & (prob.mag_t_ns <= t_end))[0]
     return ig, im
 
 
 FREE_START_SIGMAS = 10.0    # the attitude-free bias's sigma widened this much is the start's bias prior
+# the start's window: 10 min (a ninth of an orbit) resolves a wide prior's bias to ~80 deg/h (orbit, 100 Hz
+# MEMS), far inside a 0.5-3 deg/s prior, at a third of the half hour's cost (and of its look-ahead); a named
+# MEMS's 0.1 deg/s prior stays (10 sigma of 80 deg/h is wider)
+START_WINDOW_S = 600.0
 
 
-def window_bias(prob, config):
-    """(bias, covariance) of ``attitude_free_bias`` over ``first_window``, or None when the window holds fewer
-    than three gyro or magnetometer samples (the second start's and ``free_bias_start``'s one estimate)."""
-    ig, im = first_window(prob)
+def window_bias(prob, config, window_s: float = WINDOW_S):
+    """(bias, covariance, window s) of ``attitude_free_bias`` over ``first_window``, or None when the window
+    holds fewer than three gyro or magnetometer samples (the second start's and ``free_bias_start``'s)."""
+    ig, im = first_window(prob, window_s)
     if len(ig) < 3 or len(im) < 3:
         return None
-    # one run asks up to three times on problems built from the same data (setup's random walk, the second
-    # start, the MEKF check beside isam2): ~0.3-0.5 s each on 30 min of 100 Hz gyro. The key is the window's
-    # stamps, sizes, a sample of its values and the two numbers the estimate uses
-    key = (int(prob.kf_t_ns[0]), int(prob.gyro_t_ns[ig[-1]]), len(ig), len(im), int(prob.mag_t_ns[im[-1]]),
+    # one run asks more than once on problems built from the same data (setup's random walk with its MEKF
+    # candidates, the MEKF check beside isam2): ~0.5 s on 30 min of 100 Hz gyro, ~0.15 s on 10 min. The key is
+    # the window's stamps, sizes, a sample of its values and the two numbers the estimate uses
+    key = (int(prob.kf_t_ns[0]), int(prob.gyro_t_ns[ig[-1]]), len(ig), len(im), int(prob.mag_t_ns[im[-1]]), window_s,
            float(np.sum(prob.omega[ig[::101]])), float(np.sum(prob.b_body_T[im[::11]])),
            float(np.sum(prob.b_ref_T[im[::11]])), float(config.gyro_bias_prior_sigma_rad_s), float(config.mag_sigma_T))
     hit = _WINDOW_BIAS_CACHE.get(key)
@@ -133,8 +138,8 @@ def free_bias_start(prob, config):
     field is traded for a wrong bias (measured on simulated orbits: ~165 deg off). When that prior is wider
     than ``FREE_START_SIGMAS`` sigma of the attitude-free bias of the first window (``window_bias``; no
     attitude in it), the start takes that bias with its covariance widened to ``FREE_START_SIGMAS`` sigma.
-    The window reaches up to 30 min past the start, so the first filtered estimates are not causal (``note``
-    says so). A second start's bias (``config.align_bias_rad_s``, the graph's estimate of the same window) is
+    The window (``START_WINDOW_S``) reaches 10 min past the start, so the first filtered estimates are not
+    causal (``note`` says so). A second start's bias (``config.align_bias_rad_s``, the graph's estimate of the same window) is
     the mean whenever it is set, with the turn-on prior when that is the narrower. Else (None, None, note):
     zero and the turn-on prior.
 
@@ -144,7 +149,7 @@ def free_bias_start(prob, config):
     live stream could not equal the log (the 30 s fixed-lag window of an unnamed gyro, fusion.estimators.setup,
     fixed that case instead)."""
     given = None if config.align_bias_rad_s is None else np.asarray(config.align_bias_rad_s, dtype=float)
-    wb = window_bias(prob, config)
+    wb = window_bias(prob, config, START_WINDOW_S)
     if wb is None:
         return given, None, {"method": ("the second start's bias, the turn-on prior" if given is not None else
                                         "the turn-on prior (too short for an attitude-free bias)")}

@@ -109,9 +109,9 @@ Start without truth:
   trade that rotation for a wrong bias: measured on simulated orbits (fog-tactical and mpu6050 in logs
   that name no sensor, mems-nodlpf named; seed 1) the bank chose a start ~165 deg off with a bias ~900
   deg/h off, and stayed there. So, without gravity, the bank's bias prior is
-  ``fusion.estimators.bias_init.free_bias_start``'s (the attitude-free bias of the first window, 10 sigma,
+  ``fusion.estimators.bias_init.free_bias_start``'s (the attitude-free bias of the first 10 min, 10 sigma,
   when the turn-on prior is wider): 0.06-0.14 deg RMS there. On a whole log those first estimates then use
-  up to 30 min of later data: not causal (``diagnostics['bias_start']`` says so).
+  up to 10 min of later data: not causal (``diagnostics['bias_start']`` says so).
 
 ``diagnostics['converge_time_s']``: the time from the first magnetometer epoch after which the bank has
 one hypothesis left AND the largest principal attitude sigma stays below ``converge_sigma_rad`` to the
