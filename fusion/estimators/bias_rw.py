@@ -16,9 +16,9 @@ the grid's floor when the log cannot tell a small walk from none).
 Only where the MEKF's model is the graph's: without gravity (orbit, or a ground log without an
 accelerometer) and without the graph's gyro calibration state (scale, cross-axis, time offset: the MEKF has
 none, and would take their effect for a faster walk), where both are the gyro and the field with the same
-noises. On the ground the graph's
-gravity model (velocity states, factors/gravity.py) is not the MEKF's (one direction per epoch), so the
-filter's likelihood would judge another model; there the default stays (printed as such). A turn-on
+noises. On the ground the graph's gravity model (velocity states, factors/gravity.py) is not the MEKF's (one
+direction per epoch), so the filter's likelihood would judge another model; there the default stays
+(printed as such). A turn-on
 prior as wide as an unknown gyro's used to send the MEKF into a wrong basin at small random walks (its
 bank's start, fusion.estimators.mekf "Start without truth"); the attitude-free start each candidate shares
 is what makes the comparison sound.
@@ -26,8 +26,6 @@ is what makes the comparison sound.
 from __future__ import annotations
 
 import math
-
-import numpy as np
 
 DECADES = tuple(10.0 ** e for e in range(-9, -2))      # 1e-9 .. 1e-3 rad/s^2/sqrt(Hz)
 HALF = math.sqrt(10.0)
