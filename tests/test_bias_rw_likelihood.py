@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from fusion.api import estimate
+from fusion.estimators.setup import RunOptions, resolve
 from fusion.simulate import simulate
 
 
@@ -46,3 +47,16 @@ def test_fixed_lag_on_an_unnamed_tactical_gyro_resolves_its_prior_before_margina
     assert acc["nees_mean"] < 10.0, acc            # 3 dof: measured 4.6; the frozen lock was 156
     given = estimate(meas, "fixed-lag", check=False, lag_s=10.0)      # --lag is the user's: kept
     assert not any(m["name"] == "fixed_lag_window" for m in given.summary["model"])
+
+
+def test_a_long_log_is_scored_over_its_first_hours(monkeypatch):
+    # the candidates' filter runs are capped (bias_rw.MAX_SPAN_S: a day-long log would spend a minute); the cap
+    # is lowered here so that a 10 min log crosses it, and the source says what was used
+    from fusion.estimators import bias_rw
+    monkeypatch.setattr(bias_rw, "MAX_SPAN_S", 300.0)
+    meas = simulate("orbit", duration_s=600.0, seed=1, gyro_profile="fog-tactical", anonymous=True)
+    row = _rw_row(estimate(meas, "isam2", check=False))
+    assert "over the log's first 300 s" in row.source, row
+    value, note = bias_rw.likelihood_bias_rw(meas, resolve(meas, RunOptions()).config)
+    assert note["span_s"] == 300.0 and note["candidates"] >= 8, note
+    assert value == row.value                      # the setup's row is the likelihood's choice

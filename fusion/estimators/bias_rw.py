@@ -13,6 +13,11 @@ the candidate with the smallest J is taken (maximum likelihood; ``note`` gives t
 neighbours lose and the candidates within 1.92 nats of the best: a ~95 % likelihood interval, which reaches
 the grid's floor when the log cannot tell a small walk from none).
 
+Model errors the filter lacks are taken for a faster walk, the safe side (a wider bias sigma): measured on
+5-20 min orbits of an ``mpu6050`` in logs that name no gyro (its 45 ms low-pass delay unknown) the choice was
+1e-5 - 3e-4 on 4 of 5 seeds (true 1e-6), and 1e-6 on the hour; scoring only the epochs after the first
+quarter did not change that (tried), so the whole log is scored.
+
 Only where the MEKF's model is the graph's: without gravity (orbit, or a ground log without an
 accelerometer) and without the graph's gyro calibration state (scale, cross-axis, time offset: the MEKF has
 none, and would take their effect for a faster walk), where both are the gyro and the field with the same
@@ -30,6 +35,9 @@ import math
 DECADES = tuple(10.0 ** e for e in range(-9, -2))      # 1e-9 .. 1e-3 rad/s^2/sqrt(Hz)
 HALF = math.sqrt(10.0)
 INTERVAL_NATS = 1.92     # a one-parameter likelihood ratio interval of ~95 % (chi-square(1) 3.84 / 2)
+# the candidates run over at most the log's first 3 h: ~9 filter runs of 0.3 s per hour of 100 Hz gyro, so a
+# day-long log would spend a minute here; two orbits already tell a MEMS walk from a tactical one by tens of nats
+MAX_SPAN_S = 3 * 3600.0
 
 
 def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
@@ -38,8 +46,12 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
     from fusion.estimators.bias_init import free_bias_start
     from fusion.estimators.mekf import run_mekf
     from fusion.estimators.problem import build_problem
+    span_s = (int(meas.gyro_t_ns[-1]) - int(meas.gyro_t_ns[0])) * 1e-9 if len(meas.gyro_t_ns) else 0.0
+    if span_s > MAX_SPAN_S:
+        meas = _first(meas, MAX_SPAN_S)
     prob = build_problem(meas, config)
     start = free_bias_start(prob, config)         # no gravity here (the caller's condition)
+    span = min(span_s, MAX_SPAN_S)
     nll: dict[float, float] = {}
 
     def score(rw: float) -> float:
@@ -64,6 +76,16 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
     inside = [r for r, d in zip(grid, rel) if d <= INTERVAL_NATS]
     note = {"candidates": len(grid), "grid_rad_s2_sqrt_hz": grid, "nll_rel_nats": rel,
             "neighbour_loss_nats": min(lose) if lose else None, "interval_rad_s2_sqrt_hz": [min(inside), max(inside)],
-            "start": start[2].get("method")}
+            "start": start[2].get("method"), "span_s": span}
     return best, note
+
+
+def _first(meas, seconds: float):
+    """The first ``seconds`` of the log's gyro, magnetometer and accelerometer rows (the rest as it is)."""
+    import dataclasses
+    t_end = int(meas.gyro_t_ns[0]) + int(seconds * 1e9)
+    g, m = meas.gyro_t_ns <= t_end, meas.mag_t_ns <= t_end
+    return dataclasses.replace(meas, gyro_t_ns=meas.gyro_t_ns[g], omega_body_rad_s=meas.omega_body_rad_s[g],
+                               mag_t_ns=meas.mag_t_ns[m], b_body_T=meas.b_body_T[m],
+                               accel_body_m_s2=None if meas.accel_body_m_s2 is None else meas.accel_body_m_s2[g])
 

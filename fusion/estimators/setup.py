@@ -351,8 +351,10 @@ def _likelihood_rw(meas: Measurements, config: EstimatorConfig, rows: list):
     floor = " (the log cannot tell it from none)" if lo <= note["grid_rad_s2_sqrt_hz"][0] else ""
     interval = ("~95 % interval within the grid's half decade beside it" if lo == hi
                 else f"~95 % interval {lo:.1e}-{hi:.1e}{floor}")
-    src = (f"estimated from this log: the MEKF's innovation likelihood, best of {note['candidates']} candidates "
-           f"{note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}; {interval}")
+    from fusion.estimators.bias_rw import MAX_SPAN_S
+    over = f" over the log's first {MAX_SPAN_S:.0f} s" if note["span_s"] >= MAX_SPAN_S else ""
+    src = (f"estimated from this log: the MEKF's innovation likelihood{over}, best of {note['candidates']} "
+           f"candidates {note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}; {interval}")
     rows = [dataclasses.replace(r, value=rw, source=src) if r.name == "gyro_bias_random_walk" else r for r in rows]
     return config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), rows
 
