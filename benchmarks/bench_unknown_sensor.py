@@ -10,7 +10,8 @@ Each log is simulated twice with the same seed (``simulate(..., anonymous=True)`
 ground (the handheld truth's frame). Attitude RMS at every gyro sample after the first quarter
 (``accuracy_per_sample``), its per-axis split (the handheld's third axis is heading, which a building's field
 holds to its heading reference sigma in both runs), the NEES, and the model numbers the unnamed run used for
-the bias random walk (with its source). ``bmi160`` runs at 200 Hz in orbit (its 74.6 Hz low-pass needs it).
+the bias random walk (with its source); then the filters on the same logs (fixed-lag, the MEKF: RMS named /
+unnamed and the unnamed run's NEES). ``bmi160`` runs at 200 Hz in orbit (its 74.6 Hz low-pass needs it).
 """
 from __future__ import annotations
 
@@ -35,13 +36,18 @@ def _run(scenario: str, gyro: str, duration_s: float, seed: int, anonymous: bool
     from fusion.simulate import simulate
     kw = {"gyro_rate_hz": 200.0} if (gyro == "bmi160" and scenario == "orbit") else {}
     meas = simulate(scenario, duration_s=duration_s, seed=seed, gyro_profile=gyro, anonymous=anonymous, **kw)
+    frame = {} if scenario == "orbit" else {"frame": "enu"}
     t0 = time.perf_counter()
-    run = estimate(meas, "isam2", check=False, **({} if scenario == "orbit" else {"frame": "enu"}))
+    run = estimate(meas, "isam2", check=False, **frame)
     wall = time.perf_counter() - t0
     acc = run.summary["accuracy_per_sample"]
     rw = next(m for m in run.setup.model if m.name == "gyro_bias_random_walk")
-    return {"rms": acc["attitude_rms_deg"], "axes": acc["attitude_rms_per_axis_deg"], "nees": acc["nees_mean"],
-            "rw": float(rw.value), "rw_src": rw.source.split(":")[0], "wall": wall}
+    out = {"rms": acc["attitude_rms_deg"], "axes": acc["attitude_rms_per_axis_deg"], "nees": acc["nees_mean"],
+           "rw": float(rw.value), "rw_src": rw.source.split(":")[0], "wall": wall}
+    for name in ("fixed-lag", "mekf"):     # the filters: where a wide prior or a small walk went wrong before
+        a = estimate(meas, name, check=False, **frame).summary["accuracy_per_sample"]
+        out[name] = (a["attitude_rms_deg"], a["nees_mean"])
+    return out
 
 
 def main(argv=None) -> int:
@@ -69,11 +75,14 @@ def main(argv=None) -> int:
                          " / ".join(fmt(x, ".3f") for x in named["axes"]), " / ".join(fmt(x, ".3f") for x in anon["axes"]),
                          f"{fmt(named['nees'], '.2f')} / {fmt(anon['nees'], '.2f')}",
                          f"{named['rw']:.1e} / {anon['rw']:.1e} ({anon['rw_src']})",
-                         f"{fmt(named['wall'], '.1f')} / {fmt(anon['wall'], '.1f')}"))
+                         f"{fmt(named['wall'], '.1f')} / {fmt(anon['wall'], '.1f')}")
+                        + tuple(f"{fmt(named[e][0], '.4f')} / {fmt(anon[e][0], '.4f')} ({fmt(anon[e][1], '.1f')})"
+                                for e in ("fixed-lag", "mekf")))
             print(f"  {scenario} {gyro}: named {named['rms']:.4f}, unnamed {anon['rms']:.4f} deg", file=sys.stderr)
     print(md_table(["scenario", "gyro", "named RMS deg", "unnamed RMS deg", "ratio", "named axes deg",
                     "unnamed axes deg", "NEES named / unnamed", "bias RW named / unnamed (source)",
-                    "wall s named / unnamed"], rows, "llrrrllrll"))
+                    "isam2 wall s named / unnamed", "fixed-lag RMS deg named / unnamed (NEES)",
+                    "mekf RMS deg named / unnamed (NEES)"], rows, "llrrrllrllll"))
     print()
     return 0
 
