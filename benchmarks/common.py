@@ -12,7 +12,6 @@ and must not pull in gtsam when they measure a peer's memory.
 """
 from __future__ import annotations
 
-import dataclasses
 import datetime as _dt
 import importlib.metadata
 import os
@@ -85,14 +84,9 @@ def utc_now() -> str:
 
 
 def slice_meas(meas, seconds: float):
-    """The first ``seconds`` of a Measurements (gyro, magnetometer and accelerometer rows; truth is kept
-    whole: the metrics score only the estimate's span)."""
-    t_end = meas.gyro_t_ns[0] + int(seconds * 1e9)
-    g = meas.gyro_t_ns <= t_end
-    m = meas.mag_t_ns <= t_end
-    return dataclasses.replace(meas, gyro_t_ns=meas.gyro_t_ns[g], omega_body_rad_s=meas.omega_body_rad_s[g],
-                               mag_t_ns=meas.mag_t_ns[m], b_body_T=meas.b_body_T[m],
-                               accel_body_m_s2=None if meas.accel_body_m_s2 is None else meas.accel_body_m_s2[g])
+    """The first ``seconds`` of a Measurements (``Measurements.first``: gyro, magnetometer and accelerometer
+    rows; truth is kept whole: the metrics score only the estimate's span)."""
+    return meas.first(seconds)
 
 
 def latency_by_size(lat_s: Sequence[float], bin_size: int) -> list[tuple[int, float, float]]:

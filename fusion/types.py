@@ -9,7 +9,7 @@ Conventions (README, "Frames and quaternions"):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
@@ -167,6 +167,15 @@ class Measurements:
     @property
     def has_position(self) -> bool:
         return self.site is not None or self.orbit is not None or self.gnss is not None
+
+    def first(self, seconds: float) -> "Measurements":
+        """The first ``seconds`` from the first gyro stamp: gyro, magnetometer and accelerometer rows; position
+        and truth are kept whole (the metrics score only the estimate's span)."""
+        t_end = int(self.gyro_t_ns[0]) + int(seconds * 1e9)
+        g, m = self.gyro_t_ns <= t_end, self.mag_t_ns <= t_end
+        return replace(self, gyro_t_ns=self.gyro_t_ns[g], omega_body_rad_s=self.omega_body_rad_s[g],
+                       mag_t_ns=self.mag_t_ns[m], b_body_T=self.b_body_T[m],
+                       accel_body_m_s2=None if self.accel_body_m_s2 is None else self.accel_body_m_s2[g])
 
 
 @dataclass(frozen=True)

@@ -110,25 +110,10 @@ def window_bias(prob, config, window_s: float = WINDOW_S):
     ig, im = first_window(prob, window_s)
     if len(ig) < 3 or len(im) < 3:
         return None
-    # one run asks more than once on problems built from the same data (setup's random walk with its MEKF
-    # candidates, the MEKF check beside isam2): ~0.5 s on 30 min of 100 Hz gyro, ~0.15 s on 10 min. The key is
-    # the window's stamps, sizes, a sample of its values and the two numbers the estimate uses
-    key = (int(prob.kf_t_ns[0]), int(prob.gyro_t_ns[ig[-1]]), len(ig), len(im), int(prob.mag_t_ns[im[-1]]), window_s,
-           float(np.sum(prob.omega[ig[::101]])), float(np.sum(prob.b_body_T[im[::11]])),
-           float(np.sum(prob.b_ref_T[im[::11]])), float(config.gyro_bias_prior_sigma_rad_s), float(config.mag_sigma_T))
-    hit = _WINDOW_BIAS_CACHE.get(key)
-    if hit is None:
-        b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
-                                    prob.b_body_T[im], prob.b_ref_T[im], config.gyro_bias_prior_sigma_rad_s,
-                                    config.mag_sigma_T)
-        hit = (b, cov, (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9)
-        if len(_WINDOW_BIAS_CACHE) >= 4:
-            _WINDOW_BIAS_CACHE.pop(next(iter(_WINDOW_BIAS_CACHE)))
-        _WINDOW_BIAS_CACHE[key] = hit
-    return hit[0].copy(), hit[1].copy(), hit[2]
-
-
-_WINDOW_BIAS_CACHE: dict = {}    # the last four window_bias results (oldest first)
+    b, cov = attitude_free_bias(prob.gyro_t_ns[ig], prob.omega[ig], int(prob.gyro_t_ns[ig[-1]]), prob.mag_t_ns[im],
+                                prob.b_body_T[im], prob.b_ref_T[im], config.gyro_bias_prior_sigma_rad_s,
+                                config.mag_sigma_T)
+    return b, cov, (int(prob.gyro_t_ns[ig[-1]]) - int(prob.kf_t_ns[0])) * 1e-9
 
 
 def free_bias_start(prob, config):

@@ -48,7 +48,7 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
     from fusion.estimators.problem import build_problem
     span_s = (int(meas.gyro_t_ns[-1]) - int(meas.gyro_t_ns[0])) * 1e-9 if len(meas.gyro_t_ns) else 0.0
     if span_s > MAX_SPAN_S:
-        meas = _first(meas, MAX_SPAN_S)
+        meas = meas.first(MAX_SPAN_S)
     prob = build_problem(meas, config)
     start = free_bias_start(prob, config)         # no gravity here (the caller's condition)
     span = min(span_s, MAX_SPAN_S)
@@ -78,14 +78,3 @@ def likelihood_bias_rw(meas, config) -> tuple[float, dict]:
             "neighbour_loss_nats": min(lose) if lose else None, "interval_rad_s2_sqrt_hz": [min(inside), max(inside)],
             "start": start[2].get("method"), "span_s": span}
     return best, note
-
-
-def _first(meas, seconds: float):
-    """The first ``seconds`` of the log's gyro, magnetometer and accelerometer rows (the rest as it is)."""
-    import dataclasses
-    t_end = int(meas.gyro_t_ns[0]) + int(seconds * 1e9)
-    g, m = meas.gyro_t_ns <= t_end, meas.mag_t_ns <= t_end
-    return dataclasses.replace(meas, gyro_t_ns=meas.gyro_t_ns[g], omega_body_rad_s=meas.omega_body_rad_s[g],
-                               mag_t_ns=meas.mag_t_ns[m], b_body_T=meas.b_body_T[m],
-                               accel_body_m_s2=None if meas.accel_body_m_s2 is None else meas.accel_body_m_s2[g])
-
