@@ -7,7 +7,7 @@ that fits the field almost as well: measured on an unfiltered MEMS gyro tumbling
 ``fusion simulate --scenario orbit --gyro mems-nodlpf``), every estimator ended 173 deg from truth with a
 median residual only 5 % above the model's.
 
-So: the bias is estimated without the attitude over the log's first ``WINDOW_S``
+So: the bias is estimated without the attitude over the log's first ``bias_init.WINDOW_S``
 (``fusion.estimators.bias_init``). If carrying the alignment window with it instead of zero moves the
 window's far end by more than ``SMEAR_LIMIT_DEG``, the estimator runs again from that alignment and the
 run keeps the solution that fits the magnetometer better (``fusion.fit_check``: the same samples and noise
@@ -18,8 +18,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from fusion.estimators.bias_init import WINDOW_S  # noqa: F401  (the attitude-free bias's window)
 
 SMEAR_LIMIT_DEG = 5.0    # below: the two alignments differ by less than the alignment prior resolves
 GAIN_MIN = 0.01          # the second solution must lower the mean clipped chi-square by 1 % to be kept

@@ -326,9 +326,9 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         warns.append(f"{meas.source}: the log names no sensor profile we have ({what}): model numbers estimated from "
                      f"the data or defaults, each with its source under 'model' in the summary")
     no_gravity = not (ground and meas.accel_body_m_s2 is not None and config.gravity)
-    if gyro_name is None and nm is None and no_gravity and not config.gyro_calibration:
-        config, rows = _likelihood_rw(meas, config, rows)
     if gyro_name is None and nm is None and no_gravity:
+        if not config.gyro_calibration:
+            config, rows = _likelihood_rw(meas, config, rows)
         if options.lag_s is None:
             # the fixed-lag window must outlast the resolution of a turn-on prior 30x a named MEMS gyro's:
             # marginalised sooner, its first linearisations freeze a wrong bias that a small random walk then
@@ -345,13 +345,12 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
 def _likelihood_rw(meas: Measurements, config: EstimatorConfig, rows: list):
     """An unnamed gyro without gravity: its bias random walk by the MEKF's innovation likelihood
     (fusion.estimators.bias_rw), replacing the default in the config and its model row."""
-    from fusion.estimators.bias_rw import likelihood_bias_rw
+    from fusion.estimators.bias_rw import MAX_SPAN_S, likelihood_bias_rw
     rw, note = likelihood_bias_rw(meas, config)
     lo, hi = note["interval_rad_s2_sqrt_hz"]
     floor = " (the log cannot tell it from none)" if lo <= note["grid_rad_s2_sqrt_hz"][0] else ""
     interval = ("~95 % interval within the grid's half decade beside it" if lo == hi
                 else f"~95 % interval {lo:.1e}-{hi:.1e}{floor}")
-    from fusion.estimators.bias_rw import MAX_SPAN_S
     over = f" over the log's first {MAX_SPAN_S:.0f} s" if note["span_s"] >= MAX_SPAN_S else ""
     src = (f"estimated from this log: the MEKF's innovation likelihood{over}, best of {note['candidates']} "
            f"candidates {note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}; {interval}")
