@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional
 
@@ -289,6 +290,23 @@ class McapFile:
         windows = _windows([s.log_time_ns for s in series])
         # carried over from the window before: (times, series, rows) of messages not yet in a chunk
         carry = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64))
+        # each chunk's zstd compression and CRC run in a worker thread (both release the interpreter lock)
+        # while the next chunk's records are assembled: at most two chunks (~2 MiB each) are in memory
+        pending: list = []
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-zstd") as pool:
+            self._chunk_loop(series, windows, carry, w, channel_ids, buffers, block_of_row, offset_of_row,
+                             size_of_row, chunk_indexes, pending, pool)
+            while pending:
+                chunk_indexes.append(self._emit_chunk(*pending.pop(0)))
+        counts: dict = {}
+        for s in series:
+            counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)
+        return chunk_indexes, dict(sorted(counts.items())), t_lo, t_hi, n
+
+    def _chunk_loop(self, series, windows, carry, w, channel_ids, buffers, block_of_row, offset_of_row,
+                    size_of_row, chunk_indexes, pending, pool) -> None:
+        """The windows of ``_write_chunks``, cut into chunks: each chunk's records are built here and handed
+        to ``pool`` for compression; the chunk before is written once this one is handed over."""
         for k, (lo, hi) in enumerate(windows):
             last = k == len(windows) - 1
             parts = [(s.log_time_ns[a:b], np.full(b - a, j, dtype=np.int32), np.arange(a, b, dtype=np.int64))
@@ -318,23 +336,21 @@ class McapFile:
                 i1 = max(i1, i0 + 1)
                 if i1 >= m and not last:               # the next window's messages may still fit: carry
                     break
-                chunk_indexes.append(self._write_chunk(series, t_win[i0:i1], sid_win[i0:i1], row_win[i0:i1],
-                                                       sizes[i0:i1], channel_ids, buffers, block_of_row,
-                                                       offset_of_row))
+                built = self._chunk_records(series, t_win[i0:i1], sid_win[i0:i1], row_win[i0:i1], sizes[i0:i1],
+                                            channel_ids, buffers, block_of_row, offset_of_row)
+                pending.append((built, pool.submit(_compress, built[0])))
+                if len(pending) > 1:                   # the chunk before: compressed while this one was built
+                    chunk_indexes.append(self._emit_chunk(*pending.pop(0)))
                 i0 = i1
             carry = (t_win[i0:], sid_win[i0:], row_win[i0:])
             # the window's chunk buffers (records, zstd output, record bytes: ~1 MiB each, some under the
             # mmap threshold) given back to the system: left to malloc, ~45 MiB of an hour's freed buffers
             # stayed resident after the write (measured 410 -> 365 MiB RSS after it, the start 348)
             heap_trim()
-        counts: dict = {}
-        for s in series:
-            counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)
-        return chunk_indexes, dict(sorted(counts.items())), t_lo, t_hi, n
 
-    def _write_chunk(self, series, t_chunk, sid, row, size, channel_ids, buffers, block_of_row, offset_of_row):
-        """One chunk of the messages (times, series, rows, payload sizes) in file order, and its MessageIndex
-        records; returns its ChunkIndex."""
+    def _chunk_records(self, series, t_chunk, sid, row, size, channel_ids, buffers, block_of_row, offset_of_row):
+        """One chunk of the messages (times, series, rows, payload sizes) in file order: (its records,
+        uncompressed, as one uint8 buffer; times; channel ids; offsets in the chunk) for ``_emit_chunk``."""
         w = MESSAGE_HEAD.itemsize
         k = len(t_chunk)
         end = np.cumsum(w + size)
@@ -361,10 +377,15 @@ class McapFile:
                 scatter_rows(records, offsets_in_chunk[sel[in_group]] + w,
                              rows_view(buffers[int(blk[in_group[0]])], src[in_group], int(length[in_group[0]])))
         scatter_rows(records, offsets_in_chunk, head.view(np.uint8).reshape(k, w))
-        compressed = zstandard.compress(records, level=ZSTD_LEVEL)   # one-shot: no compressor shared by threads
+        return records, t_chunk, ch_chunk, offsets_in_chunk
+
+    def _emit_chunk(self, built, compressing) -> ChunkIndex:
+        """Write one chunk (``_chunk_records``' output, its compression a future of ``_compress``) and its
+        MessageIndex records; returns its ChunkIndex."""
+        records, t_chunk, ch_chunk, offsets_in_chunk = built
+        compressed, crc = compressing.result()
         chunk = Chunk(compression="zstd", data=compressed, message_start_time=int(t_chunk.min()),
-                      message_end_time=int(t_chunk.max()), uncompressed_crc=zlib.crc32(records),
-                      uncompressed_size=len(records))
+                      message_end_time=int(t_chunk.max()), uncompressed_crc=crc, uncompressed_size=len(records))
         chunk_bytes = record_bytes(chunk)
         chunk_start = self._write(chunk_bytes)
         del chunk
@@ -382,6 +403,11 @@ class McapFile:
                           chunk_start_offset=chunk_start, chunk_length=len(chunk_bytes),
                           message_index_offsets=index_offsets, message_index_length=self._pos - index_start,
                           compression="zstd", compressed_size=len(compressed), uncompressed_size=len(records))
+
+
+def _compress(records: np.ndarray) -> tuple:
+    """(zstd bytes, CRC-32) of a chunk's records: one-shot, no compressor shared between threads."""
+    return zstandard.compress(records, level=ZSTD_LEVEL), zlib.crc32(records)
 
 
 WINDOW_STRIDE = 1024          # a window boundary every ~WINDOW_STRIDE * WINDOW_POINTS messages (~2^17)
