@@ -268,7 +268,7 @@ def _cached_grid(key, g_lo: int, n_grid: int, step_ns: int, evaluate) -> np.ndar
                 _grid_cache.move_to_end((k, step))
                 i = (g_lo - lo) // step_ns
                 return b[i:i + n_grid]
-    b_grid = np.asarray(evaluate(g_lo + np.arange(n_grid, dtype=np.int64) * step_ns), dtype=float)
+    b_grid = _evaluate_in_blocks(evaluate, g_lo, n_grid, step_ns)
     b_grid.setflags(write=False)
     with _grid_lock:
         old = _grid_cache.get((key, step_ns))
@@ -278,6 +278,27 @@ def _cached_grid(key, g_lo: int, n_grid: int, step_ns: int, evaluate) -> np.ndar
             while len(_grid_cache) > GRID_CACHE_ENTRIES:
                 _grid_cache.popitem(last=False)
     return b_grid
+
+
+# ppigrf's vectorised synthesis makes ~12 KiB of temporaries per point (Legendre terms of degree 13 and
+# their products): one call over a day's 1 s grid (86,400 points) would hold ~1 GiB at once, an hour's 44 MiB.
+# So a grid is evaluated in blocks of FIELD_BLOCK_POINTS, aligned to absolute multiples of the block (a point
+# is evaluated in the same block whatever span asked for it). Measured on a 3 h orbit (10,800 points, warm):
+# peak Python memory 109 -> 41 MiB, 0.149 -> 0.177 s (each call re-interpolates ppigrf's coefficient table);
+# the values move by < 4e-21 T (the order of ppigrf's sums depends on the array's length).
+FIELD_BLOCK_POINTS = 4096
+
+
+def _evaluate_in_blocks(evaluate, g_lo: int, n_grid: int, step_ns: int) -> np.ndarray:
+    """``evaluate`` (N, 3) on the grid g_lo + i step_ns, i < n_grid, a block of FIELD_BLOCK_POINTS at a time."""
+    out = np.empty((n_grid, 3))
+    first = g_lo // step_ns                          # absolute index of the first grid point
+    i = 0
+    while i < n_grid:
+        j = min(n_grid, i + FIELD_BLOCK_POINTS - (first + i) % FIELD_BLOCK_POINTS)
+        out[i:j] = evaluate(g_lo + np.arange(i, j, dtype=np.int64) * step_ns)
+        i = j
+    return out
 
 
 def clear_caches() -> None:
@@ -317,7 +338,7 @@ def _on_grid(t_ns: np.ndarray, grid_s: float, evaluate, key=None) -> np.ndarray:
     n_grid = (int(t_ns.max()) - g_lo) // step_ns + 2          # the last grid point after the last stamp
     grid_ns = g_lo + np.arange(n_grid, dtype=np.int64) * step_ns
     if key is None:
-        b_grid = evaluate(grid_ns)
+        b_grid = _evaluate_in_blocks(evaluate, g_lo, n_grid, step_ns)
     else:
         b_grid = _cached_grid(key, g_lo, n_grid, step_ns, evaluate)
     x = (t_ns - g_lo).astype(float)                   # relative ns: integers, exact in float64 for ~100 days

@@ -17,6 +17,9 @@ from fusion.types import Estimate, Measurements, Reference, Truth
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
 from fusion.units import fmt3 as _fmt3
 
+# the per-row metrics (slerped truth, error, NEES) run this many rows at a time: at every gyro sample of a 3 h
+# log (1.08 M rows) the whole-array temporaries took ~270 MiB; elementwise, so the numbers are the same
+BLOCK_ROWS = 1 << 16
 SETTLE_FRACTION = 0.25     # accuracy is scored after the first quarter of the record (alignment, bias)
 UNOBSERVABLE_SIGMA_DEG = 10.0
 
@@ -115,13 +118,22 @@ def attitude_error_ref_rad(est: Estimate, truth: Truth) -> tuple[np.ndarray, np.
     the estimate's epochs (clipped to its span), and the in-span mask."""
     tt = truth.attitude_t_ns
     inside = (est.t_ns >= tt[0]) & (est.t_ns <= tt[-1])
-    q_true = slerp_quat_wxyz(tt, truth.q_ref_body_wxyz, est.t_ns)
-    q_est = _unit(np.asarray(est.q_ref_body_wxyz, dtype=float))
-    return quat_log_wxyz(quat_multiply_wxyz(q_est, _conj(q_true))), inside
+    err = np.empty((len(est.t_ns), 3))
+    for a in range(0, len(est.t_ns), BLOCK_ROWS):
+        b = a + BLOCK_ROWS
+        q_true = slerp_quat_wxyz(tt, truth.q_ref_body_wxyz, est.t_ns[a:b])
+        q_est = _unit(np.asarray(est.q_ref_body_wxyz[a:b], dtype=float))
+        err[a:b] = quat_log_wxyz(quat_multiply_wxyz(q_est, _conj(q_true)))
+    return err, inside
 
 
 def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    return np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[..., None])[..., 0])
+    """e^T P^-1 e per row, ``BLOCK_ROWS`` rows at a time."""
+    out = np.empty(len(err))
+    for a in range(0, len(err), BLOCK_ROWS):
+        e = err[a:a + BLOCK_ROWS]
+        out[a:a + BLOCK_ROWS] = np.einsum("ni,ni->n", e, np.linalg.solve(cov[a:a + BLOCK_ROWS], e[..., None])[..., 0])
+    return out
 
 
 def chi2_band_of_mean(dof: int, n: int, prob: float = 0.95) -> tuple[float, float]:
@@ -145,7 +157,11 @@ def accuracy(est: Estimate, meas: Measurements) -> dict | None:
     if not settled.any():
         settled = inside
     ang_deg = np.linalg.norm(err, axis=1) * RAD2DEG
-    e_nees = nees(err[settled], est.cov_att_rad2[settled])
+    first = int(np.argmax(settled))                  # settled is one run of rows (in span, after the quarter)
+    if settled[first:].all():                        # a view of the covariances, not a copy of them
+        e_nees = nees(err[first:], est.cov_att_rad2[first:])
+    else:
+        e_nees = nees(err[settled], est.cov_att_rad2[settled])
     out = {
         "settle_after_s": float(SETTLE_FRACTION * t_s[-1]),
         "attitude_rms_deg": float(np.sqrt(np.mean(ang_deg[settled] ** 2))),
@@ -155,13 +171,18 @@ def accuracy(est: Estimate, meas: Measurements) -> dict | None:
         "nees_mean": float(np.mean(e_nees)),
         "nees_samples": int(settled.sum()),
     }
-    b_true = truth_bias_at(truth, est.t_ns)
-    if b_true is not None:
-        db = est.gyro_bias_body_rad_s - b_true
-        sig = np.sqrt(np.einsum("nii->ni", est.cov_bias_rad2_s2))
+    if truth.bias_t_ns is not None:
+        sum2, n = np.zeros(3), 0
+        for a in range(0, len(est.t_ns), BLOCK_ROWS):
+            b = a + BLOCK_ROWS
+            db = est.gyro_bias_body_rad_s[a:b] - truth_bias_at(truth, est.t_ns[a:b])
+            sel = settled[a:b]
+            sum2 += np.sum(db[sel] ** 2, axis=0)
+            n += int(sel.sum())
         out["bias_error_final_deg_h"] = [float(x) for x in db[-1] * DEG_H_PER_RAD_S]
-        out["bias_sigma_final_deg_h"] = [float(x) for x in sig[-1] * DEG_H_PER_RAD_S]
-        out["bias_rms_deg_h"] = [float(x) for x in np.sqrt(np.mean(db[settled] ** 2, axis=0)) * DEG_H_PER_RAD_S]
+        sig = np.sqrt(np.diag(est.cov_bias_rad2_s2[-1]))
+        out["bias_sigma_final_deg_h"] = [float(x) for x in sig * DEG_H_PER_RAD_S]
+        out["bias_rms_deg_h"] = [float(x) for x in np.sqrt(sum2 / n) * DEG_H_PER_RAD_S]
     return out
 
 

@@ -199,6 +199,8 @@ def require_stamps(path: str, topic: str, role: str, keep: np.ndarray) -> None:
 
 
 GYRO_FIELDS = ("angular_velocity", "linear_acceleration", "linear_acceleration_covariance")   # what gyro_rows uses
+# the same for scan_mcap(eager=...): of the covariance gyro_rows reads the first element (the -1 marker) only
+GYRO_EAGER_FIELDS = ("angular_velocity", "linear_acceleration", ("linear_acceleration_covariance", 1))
 
 
 def gyro_rows(imu: dict, keep: np.ndarray):

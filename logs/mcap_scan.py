@@ -83,15 +83,22 @@ class ChannelData:
     payloads: Optional[Payloads] = None
     publish_time_ns: Optional[Int64Column] = None
     sequence: Optional[Int64Column] = None
+    # scan_mcap(eager=...): the messages already decoded, one dict of arrays (``logs.cdr.decode``) per chunk,
+    # their count, and whether eager decoding stopped for this channel (bytes it could not decode: kept)
+    decoded: list = field(default_factory=list)
+    decoded_n: int = 0
+    eager_off: bool = False
 
     @property
     def schema_name(self) -> str:
         return S.canonical_schema_name(self.schema.name) if self.schema is not None else ""
 
     def _truncate(self, n: int) -> None:
-        for column in (self.log_time_ns, self.payloads, self.publish_time_ns, self.sequence):
+        for column in (self.log_time_ns, self.publish_time_ns, self.sequence):
             if column is not None:
                 column.truncate(n)
+        if self.payloads is not None:          # the payloads after the decoded messages
+            self.payloads.truncate(n - self.decoded_n)
 
 
 @dataclass
@@ -159,6 +166,7 @@ class McapScan:
     times_for_unkept: bool = True                           # log times of channels without payloads
     raw_chunks: Optional[list] = None                       # [RawChunk] with scan_mcap(raw_chunks=True)
     raw_exclude_topics: frozenset = frozenset()             # a chunk with one of these topics is walked
+    eager: dict = field(default_factory=dict)               # topic -> fields: decoded after each chunk
 
     def topics(self) -> dict:
         """topic -> [ChannelData] (MCAP allows several channels per topic)."""

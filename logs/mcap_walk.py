@@ -110,7 +110,8 @@ def open_input(path) -> tuple:
     return name, fh
 
 
-def scan_mcap(path, *, keep_all: bool = False, raw_chunks: bool = False, raw_exclude_topics=()) -> McapScan:
+def scan_mcap(path, *, keep_all: bool = False, raw_chunks: bool = False, raw_exclude_topics=(),
+              eager: Optional[dict] = None) -> McapScan:
     """Read every record of ``path`` in file order (see module docstring for damaged files).
 
     Payloads are kept for channels whose schema ``logs.cdr`` decodes; ``keep_all`` keeps every
@@ -119,18 +120,54 @@ def scan_mcap(path, *, keep_all: bool = False, raw_chunks: bool = False, raw_exc
     from its index (``_walk_indexed_messages``), with messages of known channels only, none on
     ``raw_exclude_topics``, is kept as its record bytes (``scan.raw_chunks``, ``logs.mcap_scan.RawChunk``)
     instead of its messages; every other chunk as without it.
+    ``eager`` ({topic: fields}, without ``keep_all``; a field given as (name, k) keeps its first k columns):
+    those topics' messages are decoded (``logs.cdr.decode``, only ``fields`` besides the stamps) after each chunk and their payloads dropped (``_decode_eager``), so a
+    one-hour 100 Hz Imu topic's ~120 MiB of payload bytes never exist at once; ``logs.topics.decode_topic``
+    joins the parts.
     """
     name, fh = open_input(path)
     with fh:
         size = os.fstat(fh.fileno()).st_size
         scan = McapScan(path=name, size_bytes=size, keep_all=keep_all or raw_chunks,
-                        raw_chunks=[] if raw_chunks else None, raw_exclude_topics=frozenset(raw_exclude_topics))
+                        raw_chunks=[] if raw_chunks else None, raw_exclude_topics=frozenset(raw_exclude_topics),
+                        eager={} if keep_all or raw_chunks else dict(eager or {}))
         buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         try:
             _walk_file(buf, size, scan)
         finally:
             buf.close()
+    _decode_eager(scan)                   # messages outside chunks, or after the last one
     return scan
+
+
+def _decode_eager(scan: McapScan) -> None:
+    """Decode the kept payloads of ``scan.eager``'s topics into ``ChannelData.decoded`` and drop them. A
+    channel whose schema or encodings ``decode_topic`` would refuse, or whose bytes do not decode, keeps
+    its payloads (``eager_off``): ``decode_topic`` then raises its one-line error from them."""
+    from . import schemas as S
+    from .cdr import decode
+    if not scan.eager:
+        return
+    for cd in scan.channels.values():
+        fields = scan.eager.get(cd.channel.topic)
+        if fields is None or cd.eager_off or not cd.payloads:
+            continue
+        if cd.schema is None or cd.schema_name not in FAST_SCHEMAS or cd.channel.message_encoding != S.MESSAGE_ENCODING \
+                or cd.schema.encoding not in (S.SCHEMA_ENCODING, "ros2idl"):
+            cd.eager_off = True
+            continue
+        text = cd.schema.data.decode("utf-8", "replace") if cd.schema.encoding == S.SCHEMA_ENCODING else None
+        try:
+            part = decode(cd.schema_name, cd.payloads, text, [f if isinstance(f, str) else f[0] for f in fields])
+        except Exception:                 # undecodable: decode_topic reports it from the payloads
+            cd.eager_off = True
+            continue
+        for f in fields:                  # (name, k): only its first k columns are used
+            if not isinstance(f, str):
+                part[f[0]] = np.ascontiguousarray(part[f[0]][:, :f[1]])
+        cd.decoded.append(part)
+        cd.decoded_n += len(cd.payloads)
+        cd.payloads.clear()
 
 
 def _walk_file(buf, size: int, scan: McapScan) -> None:
@@ -243,6 +280,7 @@ def _walk_chunk(buf, body: int, end: int, scan: McapScan) -> None:
             cd._truncate(marks.get(cid, 0))
         scan.orphan_messages = orphans
         raise
+    _decode_eager(scan)
 
 
 def _indexed_message_offsets(buf, end: int) -> Optional[np.ndarray]:

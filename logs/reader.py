@@ -17,7 +17,7 @@ from fusion.errors import ConfigError, LogError
 from fusion.types import (REFERENCE_FRAMES, Estimate, GnssTrack, Measurements, Orbit, Reference, Site, Truth)
 
 from . import schemas as S
-from .checks import (GYRO_FIELDS, TRUTH_QUAT_NORM_TOL, check_units, gyro_rows, mag_rows, ordered_by_stamp,
+from .checks import (GYRO_EAGER_FIELDS, GYRO_FIELDS, TRUTH_QUAT_NORM_TOL, check_units, gyro_rows, mag_rows, ordered_by_stamp,
                      require_stamps, saturation, timing_notes)
 from .mcap_scan import McapScan, damage_warning
 from .mcap_walk import scan_mcap
@@ -177,7 +177,10 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
     Raises LogError / LogUnitsError with one line naming the file, what was expected and what came.
     ``scan``: this file's ``scan_mcap`` already made (a caller reading one file twice walks it once).
     """
-    scan = scan_mcap(path) if scan is None else scan
+    # the gyro's topic (the one named, else the default name) decoded chunk by chunk while scanning: its
+    # payloads are the bulk of a log (~120 MiB an hour of 100 Hz Imu) and never exist at once. A gyro found by
+    # its schema under another name is decoded after the scan, from its kept payloads, as before.
+    scan = scan_mcap(path, eager={imu_topic or S.TOPIC_IMU: GYRO_EAGER_FIELDS}) if scan is None else scan
     notes: dict = {"truncated": scan.truncated, "summary_missing": not scan.footer, "warnings": []}
     warning = damage_warning(scan)
     if warning:
@@ -189,10 +192,13 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
 
     imu = decode_topic(scan, gyro_topic, S.IMU, "gyro", fields=GYRO_FIELDS)
     for cd in scan.topics()[gyro_topic]:          # decoded: the largest topic's bytes are not needed again
-        cd.payloads.clear()
+        if cd.payloads is not None:
+            cd.payloads.clear()
+        cd.decoded = []
     keep = ordered_by_stamp(imu, "gyro", notes, scan.path, gyro_topic)
     require_stamps(scan.path, gyro_topic, "gyro", keep)
     gyro_t_ns, omega, notes["gyro_invalid"], notes["gyro_nan"], accel = gyro_rows(imu, keep)
+    del imu, keep                                 # the decoded fields (~45 MiB an hour): copied out above
     timing_notes(gyro_t_ns, "gyro", notes)
     n_sat, level = saturation(omega)
     notes["gyro_saturated"], notes["gyro_saturation_level_rad_s"] = n_sat, level

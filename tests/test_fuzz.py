@@ -306,7 +306,9 @@ def test_run_failing_midway_keeps_the_previous_output(short_log, tmp_path, capsy
     calls = _fail_after(monkeypatch, 3, exc)
     assert main(["run", str(short_log), "-o", str(out), "--no-check"]) == rc
     _, err = capsys.readouterr()
-    assert calls["n"] == 3                                   # two chunks had been written to the temp file
+    # two chunks had been written to the temp file when the third compression failed; the compression runs
+    # one chunk ahead in a worker thread (logs.mcap_file), so the fourth may have started before it was seen
+    assert calls["n"] in (3, 4)
     assert err.count("\n") == 1 and err.startswith("error: ")
     assert _sha(out) == good
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fused.mcap"]      # no .partial left

@@ -187,3 +187,34 @@ def test_write_fused_holds_one_window_of_messages_not_the_whole_output(tmp_path)
     est_q, dense_q = _synthetic_hour(900.0)
     peak_q = _traced_write_peak_mib(tmp_path / "quarter.mcap", est_q, dense_q)
     assert peak - peak_q < 4.0, f"hour {peak:.1f} MiB, quarter hour {peak_q:.1f} MiB"
+
+
+def test_read_log_decodes_the_gyro_topic_chunk_by_chunk(tmp_path):
+    # issue #17: read_log kept every payload of the log until it decoded each topic whole; the gyro's Imu
+    # messages (~330 B each, 100 Hz: ~120 MiB an hour) were the bulk of the read's peak (3 h orbit: traced peak
+    # 542 MiB, 223 after). Now the gyro topic is decoded after each chunk (scan_mcap(eager=...)) and only the
+    # fields it needs are kept (~65 B a message). The arrays must be the same as the whole-topic decode's.
+    import tracemalloc
+
+    from logs.mcap_walk import scan_mcap
+    from logs.reader import read_log
+    from logs.writer import write_log
+    path = tmp_path / "orbit.mcap"
+    write_log(path, simulate("orbit", duration_s=1200.0, seed=2))
+    scan = scan_mcap(path)                                   # no eager decoding: every payload kept
+    imu_mib = sum(b[0].nbytes for cd in scan.topics()["/imu"] for b in cd.payloads.blocks()) / 2**20
+    whole = read_log(path, scan=scan)
+    del scan
+    tracemalloc.start()
+    try:
+        eager = read_log(path)
+        peak_mib = tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+    for name in ("gyro_t_ns", "omega_body_rad_s", "mag_t_ns", "b_body_T"):
+        assert np.array_equal(getattr(whole, name), getattr(eager, name)), name
+    assert (whole.accel_body_m_s2 is None) == (eager.accel_body_m_s2 is None)
+    assert whole.notes == eager.notes
+    # the whole read, every topic and the result included, below the gyro's payload bytes alone: they were all
+    # held at once before (its decoded fields are a fifth of them, the other topics at 10 Hz a tenth each)
+    assert peak_mib < imu_mib, (peak_mib, imu_mib)          # 20 min: 37 MiB of payloads; peak 61 before, 25 now
