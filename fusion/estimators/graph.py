@@ -317,15 +317,17 @@ class GraphBuilder:
             else:
                 t, w = interval
             t_end = int(p.kf_t_ns[j])
-            q = np.append(p.mag_t_ns[s0:s1], t_end)
-            dR = rotations.partial_rotations(self._carry_rates(w), t, t_end, q, bias_hat)
-            # R(t) = R_j DeltaR(t->t_j)^T with DeltaR(t->t_j) = DeltaR(t_k->t)^T DeltaR(t_k->t_j)
-            to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])        # dR_full^T dR_partial
-            moved = np.einsum("nij,nj->ni", to_end, p.b_body_T[s0:s1])
             if cfg.gyro_time_offset:      # carried at gyro stamp t_m + dt_hat, with its derivatives
                 carried = mto.moved_samples(w, t, t_end, p.mag_t_ns[s0:s1], p.b_body_T[s0:s1], bias_hat,
                                             self.calib_hat)
                 moved = carried[0]
+                to_end = None             # only the hard-iron factor reads it, and EstimatorConfig refuses both
+            else:
+                q = np.append(p.mag_t_ns[s0:s1], t_end)
+                dR = rotations.partial_rotations(self._carry_rates(w), t, t_end, q, bias_hat)
+                # R(t) = R_j DeltaR(t->t_j)^T with DeltaR(t->t_j) = DeltaR(t_k->t)^T DeltaR(t_k->t_j)
+                to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])        # dR_full^T dR_partial
+                moved = np.einsum("nij,nj->ni", to_end, p.b_body_T[s0:s1])
             dts = (t_end - p.mag_t_ns[s0:s1]) * 1e-9
         b_ref = p.b_ref_T[s0:s1]
         sig = magnetometer.effective_sigma_T(cfg.mag_sigma_T, b_ref, cfg.gyro_noise_density_rad_s_sqrt_hz, dts)
@@ -338,14 +340,16 @@ class GraphBuilder:
                     self.dip_keep[j] = keep
             if not keep.any():
                 return
-            moved, sig, to_end, b_ref = moved[keep], sig[keep], to_end[keep], b_ref[keep]
+            moved, sig, b_ref = moved[keep], sig[keep], b_ref[keep]
+            to_end = None if to_end is None else to_end[keep]
             carried = None if carried is None else tuple(x[keep] for x in carried)
         gated_before = self.mag_keep is not None and j in self.mag_keep
         if (self._pred is not None or gated_before) and cfg.mag_model == "field" and not cfg.hard_iron:
             keep = self._innovation_gate(j, moved, b_ref, sig)
             if not keep.any():
                 return
-            moved, sig, to_end, b_ref = moved[keep], sig[keep], to_end[keep], b_ref[keep]
+            moved, sig, b_ref = moved[keep], sig[keep], b_ref[keep]
+            to_end = None if to_end is None else to_end[keep]
             carried = None if carried is None else tuple(x[keep] for x in carried)
         if cfg.mag_model == "heading":
             self._add_heading_factor(graph, j, moved, sig, b_ref)
