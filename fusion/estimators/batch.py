@@ -24,7 +24,7 @@ from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
 from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
-                                     initial_values, make_estimate, prior_graph)
+                                     make_estimate, prior_graph)
 from fusion.estimators.calib_point import CALIB_POINT_TOL_RAD, calib_point_error_rad, calibration_diagnostics
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
@@ -85,10 +85,7 @@ def build_graph(prob, config: EstimatorConfig, al, bias_hat: np.ndarray | None, 
     if calib_hat is not None:           # the calibration point of the previous pass (graph.py: C(0))
         builder.calib_hat = np.asarray(calib_hat, dtype=float)
     graph = prior_graph(prob, builder, al)
-    values = initial_values(al, config) if init is None else gtsam.Values(init)
-    if init is None:
-        for key, v in builder.new_values(0):          # the builder's own states (velocity on the ground)
-            values.insert(key, v)
+    values = builder.start_values(al) if init is None else gtsam.Values(init)
     if init is None and bias_hat is not None:
         values.update(B(0), np.asarray(bias_hat[0], dtype=float))
     Rk = gtsam.Rot3(al.R_ref_body0)

@@ -191,6 +191,14 @@ class GraphBuilder:
         self.predicted = self._pred = None
         return self.interval(k, bias_hat)
 
+    def start_values(self, al: Alignment) -> gtsam.Values:
+        """The states at keyframe 0 (``initial_values``) and the builder's own there (``new_values(0)``: the
+        velocity on the ground): what every solver starts from."""
+        v = initial_values(al, self.config)
+        for key, value in self.new_values(0):
+            v.insert(key, value)
+        return v
+
     def new_values(self, k: int) -> list:
         """(key, initial value) of the builder's own states at keyframe k beyond R(k) and B(k): the
         velocity V(k) on ground logs with an accelerometer (factors/gravity.py), else none. The solvers

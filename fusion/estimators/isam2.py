@@ -31,7 +31,7 @@ from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
 from fusion.estimators.alignment import align
 from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
-                                     initial_values, isam2_params, make_estimate, prior_graph)
+                                     isam2_params, make_estimate, prior_graph)
 from fusion.estimators.calib_point import CALIB_POINT_TOL_RAD, calib_point_error_rad, calibration_diagnostics
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
@@ -47,9 +47,7 @@ class IncrementalGraph:
         self.prob, self.builder, self.config = prob, builder, config
         self.solver, self.fixed_lag = solver, fixed_lag
         self.graph = prior_graph(prob, builder, al)
-        self.values = initial_values(al, config)
-        for key, v in builder.new_values(0):          # the builder's own states (velocity on the ground)
-            self.values.insert(key, v)
+        self.values = builder.start_values(al)
         self.stamps = {key: prob.t_s(0) for key in self.values.keys()}
         self.R_cur = gtsam.Rot3(al.R_ref_body0)
         self.b_hat = np.zeros(3)
