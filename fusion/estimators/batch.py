@@ -21,11 +21,11 @@ from factors.gyro_calibration import C
 from fusion import timing
 from fusion.errors import EstimationError, FusionError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
-from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
+from fusion.estimators.bias_point import MAX_BIAS_PASSES
 from fusion.estimators.alignment import align
 from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      make_estimate, prior_graph)
-from fusion.estimators.calib_point import CALIB_POINT_TOL_RAD, calib_point_error_rad, calibration_diagnostics
+from fusion.estimators.calib_point import calibration_diagnostics, stale_intervals
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 
@@ -172,17 +172,16 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             seconds["build"] += t1 - t0
             seconds["solve"] += time.perf_counter() - t1
             b_new = np.array([result.atVector(B(k)) for k in range(K)])
-            off = bias_point_error_rad(prob.kf_t_ns, np.arange(K - 1), b_new[:-1],
-                                       np.zeros_like(b_new[:-1]) if bias_hat is None else bias_hat[:-1])
-            bias_hat, init = b_new, result
-            stale = np.any(off > BIAS_POINT_TOL_RAD)
+            ks = np.arange(K - 1)
+            c_new = c_old = None
             if config.gyro_calibration:      # and the calibration point C(0) (calib_point.calib_point_error_rad)
                 c_new = np.asarray(result.atVector(C(0)))
-                c_old = np.zeros_like(c_new) if calib_hat is None else calib_hat
-                ks = np.arange(K - 1)
-                stale |= bool(np.any(calib_point_error_rad(intervals, ks, c_new,
-                                                           np.tile(c_old, (len(ks), 1))) > CALIB_POINT_TOL_RAD))
-                calib_hat = c_new
+                c_old = np.tile(np.zeros_like(c_new) if calib_hat is None else calib_hat, (len(ks), 1))
+            stale = bool(np.any(stale_intervals(prob.kf_t_ns, ks, b_new[:-1],
+                                                np.zeros_like(b_new[:-1]) if bias_hat is None else bias_hat[:-1],
+                                                config, intervals, c_new, c_old)))
+            bias_hat, init = b_new, result
+            calib_hat = c_new if config.gyro_calibration else calib_hat
             if not stale:
                 break
         t2 = time.perf_counter()

@@ -8,6 +8,7 @@ import numpy as np
 from factors import gyro_calibration as gc
 from factors.gyro_calibration import C
 from fusion.estimators.base import EstimatorConfig
+from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, bias_point_error_rad
 
 
 def calibration_prior_sigmas(config: EstimatorConfig) -> np.ndarray:
@@ -46,3 +47,15 @@ def calib_point_error_rad(builder, intervals, c_solved: np.ndarray, c_hat) -> np
         rate = float(np.linalg.norm(w, axis=1).max()) if len(w) else 0.0
         out[i] = float(d[:9].max()) * builder.interval_turn_rad(int(k)) + float(d[gc.I_TIME_OFFSET]) * rate
     return out
+
+
+def stale_intervals(kf_t_ns: np.ndarray, intervals, b_solved_rad_s, b_hat_rad_s, config: EstimatorConfig,
+                    builder=None, c_solved=None, c_hat=None) -> np.ndarray:
+    """Per interval (``intervals``, rows of the arrays alike): True when it must be re-built about the solved
+    point: its bias point is off by more than ``BIAS_POINT_TOL_RAD`` of rotation over it, or, with the
+    calibration state, its calibration point by more than ``CALIB_POINT_TOL_RAD`` (``builder`` gives the
+    intervals' gyro). The one test of isam2's re-build passes and batch's pass loop."""
+    stale = bias_point_error_rad(kf_t_ns, intervals, b_solved_rad_s, b_hat_rad_s) > BIAS_POINT_TOL_RAD
+    if config.gyro_calibration:
+        stale |= calib_point_error_rad(builder, intervals, c_solved, c_hat) > CALIB_POINT_TOL_RAD
+    return stale

@@ -28,11 +28,11 @@ from factors import B, H, R
 from factors.gyro_calibration import C
 from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
-from fusion.estimators.bias_point import BIAS_POINT_TOL_RAD, MAX_BIAS_PASSES, bias_point_error_rad
+from fusion.estimators.bias_point import MAX_BIAS_PASSES
 from fusion.estimators.alignment import align
 from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      isam2_params, make_estimate, prior_graph)
-from fusion.estimators.calib_point import CALIB_POINT_TOL_RAD, calib_point_error_rad, calibration_diagnostics
+from fusion.estimators.calib_point import calibration_diagnostics, stale_intervals
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 
@@ -160,13 +160,12 @@ class IncrementalGraph:
             b_hat = np.array([self.built[k][0] for k in ks]).reshape(-1, 3)
             best = self.solver.calculateBestEstimate()     # full back-substitution (not the wildfire's)
             b_s = np.array([best.atVector(B(int(k))) for k in ks]).reshape(-1, 3)
-            stale_b = bias_point_error_rad(p.kf_t_ns, ks, b_s, b_hat) > BIAS_POINT_TOL_RAD
+            c_s = c_built = None
             if self.config.gyro_calibration:      # and those whose calibration point C(0) has moved on
                 c_s = np.asarray(best.atVector(C(0)))
                 self.builder.calib_hat = c_s
-                stale_b |= calib_point_error_rad(self.builder, ks, c_s, [self.built_calib[int(k)] for k in ks]) \
-                    > CALIB_POINT_TOL_RAD
-            stale = np.nonzero(stale_b)[0]
+                c_built = [self.built_calib[int(k)] for k in ks]
+            stale = np.nonzero(stale_intervals(p.kf_t_ns, ks, b_s, b_hat, self.config, self.builder, c_s, c_built))[0]
             if len(stale) == 0:
                 break
             graph, remove, pending = gtsam.NonlinearFactorGraph(), [], []
