@@ -13,6 +13,8 @@ rotation moves the field direction by < 4e-3 deg).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -140,6 +142,27 @@ def rotation_to_quat_wxyz(rot: Rotation) -> np.ndarray:
     """Scalar-first quaternions with w >= 0 (a canonical sign) from a scipy Rotation."""
     q = rot.as_quat()[..., [3, 0, 1, 2]]
     return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_log_wxyz(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) of unit quaternions: the shortest rotation (angle <= pi), as scipy's as_rotvec."""
+    q = np.where(q[:, :1] < 0.0, -q, q)
+    v = q[:, 1:]
+    s = np.sqrt(np.einsum("ij,ij->i", v, v))
+    angle = 2.0 * np.arctan2(s, q[:, 0])
+    # angle / s -> 2 / w as s -> 0 (atan2(s, w) ~ s / w): no division by zero at the identity
+    # (w = 0, a half turn, has s = 1: the where keeps 2 / 0 out of the result and errstate out of the warnings)
+    with np.errstate(divide="ignore"):
+        scale = np.where(s > 0.0, angle / np.where(s > 0.0, s, 1.0), 2.0 / q[:, 0])
+    return v * scale[:, None]
+
+
+def quat_exp_wxyz(v: np.ndarray) -> np.ndarray:
+    """Unit quaternions of rotation vectors (N, 3)."""
+    angle = np.sqrt(np.einsum("ij,ij->i", v, v))
+    # sin(angle / 2) / angle = sinc(angle / 2pi) / 2 (numpy's sinc is sin(pi x) / (pi x), 1 at 0)
+    return np.concatenate([np.cos(0.5 * angle)[:, None], v * (0.5 * np.sinc(angle / (2.0 * math.pi)))[:, None]],
+                          axis=1)
 
 
 def skew(v) -> np.ndarray:

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from fusion.calibration_summary import calibration_rows, calibration_summary
-from fusion.frames import cone_angle_deg, quat_multiply_wxyz, quat_wxyz_to_rotation
+from fusion.frames import cone_angle_deg, quat_exp_wxyz, quat_log_wxyz, quat_multiply_wxyz, quat_wxyz_to_rotation  # noqa: F401
 from fusion.types import Estimate, Measurements, Reference, Truth
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
 from fusion.units import fmt3 as _fmt3
@@ -75,27 +75,6 @@ def _unit(q: np.ndarray) -> np.ndarray:
 
 def _conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def quat_log_wxyz(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (N, 3) of unit quaternions: the shortest rotation (angle <= pi), as scipy's as_rotvec."""
-    q = np.where(q[:, :1] < 0.0, -q, q)
-    v = q[:, 1:]
-    s = np.sqrt(np.einsum("ij,ij->i", v, v))
-    angle = 2.0 * np.arctan2(s, q[:, 0])
-    # angle / s -> 2 / w as s -> 0 (atan2(s, w) ~ s / w): no division by zero at the identity
-    # (w = 0, a half turn, has s = 1: the where keeps 2 / 0 out of the result and errstate out of the warnings)
-    with np.errstate(divide="ignore"):
-        scale = np.where(s > 0.0, angle / np.where(s > 0.0, s, 1.0), 2.0 / q[:, 0])
-    return v * scale[:, None]
-
-
-def quat_exp_wxyz(v: np.ndarray) -> np.ndarray:
-    """Unit quaternions of rotation vectors (N, 3)."""
-    angle = np.sqrt(np.einsum("ij,ij->i", v, v))
-    # sin(angle / 2) / angle = sinc(angle / 2pi) / 2 (numpy's sinc is sin(pi x) / (pi x), 1 at 0)
-    return np.concatenate([np.cos(0.5 * angle)[:, None], v * (0.5 * np.sinc(angle / (2.0 * math.pi)))[:, None]],
-                          axis=1)
 
 
 def slerp_quat_wxyz(key_t_ns: np.ndarray, q_wxyz: np.ndarray, t_ns: np.ndarray) -> np.ndarray:

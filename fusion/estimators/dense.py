@@ -19,13 +19,14 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from fusion import frames
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.jit import maybe_njit
 from fusion.estimators.mekf_kernels import quat_multiply, so3_coefficients
 from fusion.types import Estimate, Measurements
+
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])     # a unit quaternion times this: its inverse
 
 SMOOTHERS = ("isam2", "fixed-lag", "batch")
 
@@ -116,13 +117,17 @@ def _blend_block(idx, gyro_t, omega, ep_t, ep_q, ep_b, P, Pb, q_f, e_f, q_b, e_b
     the smoothers' forward-backward blend when ``q_b`` is given, else the filters' forward propagation."""
     t = gyro_t[idx]
     ef = e_f[idx]
-    R_f = frames.quat_wxyz_to_rotation(q_f[idx])
+    # the blend in numpy quaternions (scipy's Rotation product costs ~1 us a row: 0.37 s of an hour's 0.73 s)
+    qf = q_f[idx]
+    qf = qf / np.sqrt(np.einsum("ij,ij->i", qf, qf))[:, None]
     if q_b is not None:
         eb = e_b[idx]
         span = (ep_t[eb] - ep_t[ef]) * 1e-9
         a = np.where(span > 0, (t - ep_t[ef]) * 1e-9 / np.where(span > 0, span, 1.0), 0.0)
-        R_b = frames.quat_wxyz_to_rotation(q_b[idx])
-        R = R_f * Rotation.from_rotvec(a[:, None] * (R_f.inv() * R_b).as_rotvec())
+        qb = q_b[idx]
+        qb = qb / np.sqrt(np.einsum("ij,ij->i", qb, qb))[:, None]
+        rel = frames.quat_log_wxyz(frames.quat_multiply_wxyz(qf * _CONJ, qb))        # Log(R_f^-1 R_b)
+        qf = frames.quat_multiply_wxyz(qf, frames.quat_exp_wxyz(a[:, None] * rel))  # R_f Exp(a Log(R_f^-1 R_b))
         cov = ((1 - a)[:, None, None] * P[ef] + a[:, None, None] * P[eb]
                + (a * (1 - a) * span * nd2)[:, None, None] * np.eye(3))
         b = (1 - a)[:, None] * ep_b[ef] + a[:, None] * ep_b[np.maximum(eb - 1, 0)]
@@ -130,13 +135,12 @@ def _blend_block(idx, gyro_t, omega, ep_t, ep_q, ep_b, P, Pb, q_f, e_f, q_b, e_b
     else:
         dt = (t - ep_t[ef]) * 1e-9
         sb2 = np.trace(Pb[ef], axis1=1, axis2=2) / 3.0
-        R = R_f
         cov = P[ef] + (dt * nd2 + dt**2 * sb2)[:, None, None] * np.eye(3)
         b = ep_b[ef].copy()
         cov_b = Pb[ef].copy()
     # at an epoch's own stamp the row IS the epoch's estimate (bit for bit, not a quaternion round trip)
     at = t == ep_t[ef]
-    q = frames.rotation_to_quat_wxyz(R)
+    q = np.where(qf[:, :1] < 0.0, -qf, qf)                     # the canonical sign, w >= 0
     q[at] = ep_q[ef[at]]
     cov[at], b[at], cov_b[at] = P[ef[at]], ep_b[ef[at]], Pb[ef[at]]
     q_out[:] = q
