@@ -143,15 +143,44 @@ def saturation(omega_body_rad_s: np.ndarray) -> tuple[int, Optional[float]]:
     return int(np.count_nonzero(at_clip)), level_max
 
 
+R_EARTH_DIPOLE_M = 6.3712e6           # the radius at which the geomagnetic 15-70 uT is quoted (IGRF's reference)
+
+
+def orbit_field_scale(tle_line2: Optional[str]) -> tuple[float, float]:
+    """(smallest, largest) factor by which the field at an orbit's apogee / perigee is weaker than at the
+    ground: the dipole's (R_E / r)^3, r from the TLE's mean motion (Kepler) and eccentricity. (1, 1) without
+    an orbit (or a TLE that does not parse: the sgp4 propagation reports that one)."""
+    if not tle_line2:
+        return 1.0, 1.0
+    try:
+        ecc = float("0." + tle_line2[26:33].strip())
+        n_rad_s = float(tle_line2[52:63]) * 2.0 * math.pi / 86400.0
+    except ValueError:
+        return 1.0, 1.0
+    if not (n_rad_s > 0 and 0.0 <= ecc < 1.0):
+        return 1.0, 1.0
+    from fusion.constants import MU_EARTH_M3_S2
+    a_m = (MU_EARTH_M3_S2 / n_rad_s ** 2) ** (1.0 / 3.0)
+    r_p, r_a = max(a_m * (1.0 - ecc), R_EARTH_DIPOLE_M), max(a_m * (1.0 + ecc), R_EARTH_DIPOLE_M)
+    return (R_EARTH_DIPOLE_M / r_a) ** 3, (R_EARTH_DIPOLE_M / r_p) ** 3
+
+
 def check_units(path: str, gyro_topic: str, omega_body_rad_s: np.ndarray, mag_topic: str,
-                b_body_T: np.ndarray) -> None:
-    """Raise LogUnitsError for a magnetometer clearly not in tesla or a gyro clearly in deg/s."""
+                b_body_T: np.ndarray, orbit_tle_line2: Optional[str] = None) -> None:
+    """Raise LogUnitsError for a magnetometer clearly not in tesla or a gyro clearly in deg/s. In orbit
+    (``orbit_tle_line2``, the log's TLE) the field's band shrinks with the dipole's (R_E / r)^3: at
+    geostationary altitude the Earth's field is ~100 nT, not 15-70 uT."""
     median = mag_median_T(b_body_T)
-    if median is not None and not MAG_GATE_T[0] <= median <= MAG_GATE_T[1]:
-        hint = guess_mag_unit(median) or "unit not recognised (expected gauss, uT, mG or nT)"
+    lo_f, hi_f = orbit_field_scale(orbit_tle_line2)
+    gate = (MAG_GATE_T[0] * lo_f, MAG_GATE_T[1] * hi_f)
+    if median is not None and not gate[0] <= median <= gate[1]:
+        hint = guess_mag_unit(median / hi_f if median > gate[1] else median / lo_f) \
+            or "unit not recognised (expected gauss, uT, mG or nT)"
+        where = ("geomagnetic 15-70 uT" if orbit_tle_line2 is None else
+                 f"geomagnetic {15e-6 * lo_f * 1e9:.3g}-{70e-6 * hi_f * 1e9:.3g} nT at the orbit's altitudes")
         raise LogUnitsError(
-            f"{path}: topic {mag_topic!r}: expected magnetic field in tesla (geomagnetic 15-70 uT; "
-            f"median |B| within [{MAG_GATE_T[0]:g}, {MAG_GATE_T[1]:g}] T), got median |B| = {median:.6g}; {hint}")
+            f"{path}: topic {mag_topic!r}: expected magnetic field in tesla ({where}; "
+            f"median |B| within [{gate[0]:g}, {gate[1]:g}] T), got median |B| = {median:.6g}; {hint}")
     p99 = gyro_p99_rad_s(omega_body_rad_s)
     if p99 is not None and p99 >= GYRO_P99_MAX_RAD_S:
         raise LogUnitsError(

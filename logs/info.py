@@ -26,7 +26,7 @@ from fusion.gaps import gap_steps
 
 from . import schemas as S
 from .cdr import FAST_SCHEMAS, decode
-from .checks import (GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, guess_mag_unit, gyro_p99_rad_s,
+from .checks import (GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, guess_mag_unit, gyro_p99_rad_s, orbit_field_scale,
                      mag_median_T, valid_rows)
 from .mcap_scan import damage_warning
 from .mcap_walk import scan_mcap
@@ -71,17 +71,24 @@ def _timing(stamp_ns: np.ndarray) -> dict:
     return out
 
 
-def mag_units_warning(topic: str, median_T: Optional[float]) -> Optional[str]:
+def mag_units_warning(topic: str, median_T: Optional[float], orbit_tle_line2: Optional[str] = None) -> Optional[str]:
+    """A warning when the median |B| read as tesla is not the Earth's field (in orbit: at the orbit's
+    altitudes, ``checks.orbit_field_scale``), naming the likely unit; None when it is."""
     if median_T is None:
         return f"topic {topic!r}: no complete magnetometer sample (all NaN): units not checked"
-    if MAG_EARTH_T[0] <= median_T <= MAG_EARTH_T[1]:
+    lo_f, hi_f = orbit_field_scale(orbit_tle_line2)
+    # a consumer magnetometer's noise (up to ~0.5 uT per axis) adds to |B| in quadrature: nothing on the ground,
+    # but at geostationary altitude (~100-250 nT) it is most of the measured magnitude
+    top = math.hypot(MAG_EARTH_T[1] * hi_f, math.sqrt(3.0) * 0.5e-6)
+    if MAG_EARTH_T[0] * lo_f <= median_T <= top:
         return None
-    guess = guess_mag_unit(median_T)
+    earth = ("the geomagnetic 15-70 uT" if orbit_tle_line2 is None else
+             f"the geomagnetic {MAG_EARTH_T[0] * lo_f * 1e9:.3g}-{MAG_EARTH_T[1] * hi_f * 1e9:.3g} nT at the orbit's altitudes")
+    guess = guess_mag_unit(median_T / hi_f if median_T > top else median_T / lo_f)
     if guess:
-        return (f"topic {topic!r}: median |B| = {median_T:.6g} read as tesla is not the geomagnetic "
-                f"15-70 uT; {guess}")
-    if MAG_GATE_T[0] <= median_T <= MAG_GATE_T[1]:
-        return (f"topic {topic!r}: median |B| = {median_T * 1e6:.4g} uT is outside the geomagnetic 15-70 uT: "
+        return f"topic {topic!r}: median |B| = {median_T:.6g} read as tesla is not {earth}; {guess}"
+    if MAG_GATE_T[0] * lo_f <= median_T <= MAG_GATE_T[1] * hi_f:
+        return (f"topic {topic!r}: median |B| = {median_T * 1e6:.4g} uT is outside {earth}: "
                 f"a disturbed, uncalibrated or normalised magnetometer?")
     return f"topic {topic!r}: median |B| = {median_T:.6g} is not tesla and matches no known unit"
 
@@ -177,7 +184,8 @@ def log_info(path) -> dict:
         median = mag_median_T(decoded[mag_topic]["magnetic_field"])
         units["mag_median_T"] = median
         units["mag_median_uT"] = median * 1e6 if median is not None else None
-        w = mag_units_warning(mag_topic, median)
+        meta = scan.metadata_dict().get("orbit") or {}
+        w = mag_units_warning(mag_topic, median, meta.get("tle_line2"))
         if w:
             warnings.append(w)
     gyro_topic = roles["gyro"]

@@ -215,15 +215,15 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
     if notes["mag_nan"] == len(mag_t_ns):
         notes["warnings"].append(f"{scan.path}: topic {mag_topic_!r}: every magnetometer sample is NaN")
 
-    check_units(scan.path, gyro_topic, omega, mag_topic_, b_body_T)
-
     meta = scan.metadata_dict()
+    orbit = orbit_from_metadata(scan.path, meta["orbit"]) if "orbit" in meta else None
+    check_units(scan.path, gyro_topic, omega, mag_topic_, b_body_T, orbit.tle_line2 if orbit else None)
+
     site_ = site
     notes["site_source"] = "argument" if site is not None else None
     if site_ is None and "site" in meta:
         site_ = site_from_metadata(scan.path, meta["site"])
         notes["site_source"] = "metadata"
-    orbit = orbit_from_metadata(scan.path, meta["orbit"]) if "orbit" in meta else None
     if "scenario" in meta:
         notes["scenario"] = meta["scenario"]
     gnss = read_gnss(scan, gnss_topic_, notes) if gnss_topic_ else None

@@ -7,6 +7,7 @@ in, the same float64 out), so comparisons are exact, not toleranced.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import hashlib
 import io
 import json
@@ -648,9 +649,10 @@ def test_logs_imports_no_estimator_or_cli():
     # the shared vocabulary, the one atomic writer (fusion.atomic: plain file plumbing, no format) and the
     # one definition of a gap (fusion.gaps, numpy only); not the package root `fusion`, whose __init__
     # reaches fusion.api and so logs/ again (an import cycle); fusion.heap (ctypes only: the writer gives its
-    # freed chunk buffers back to the system, issue #17)
+    # freed chunk buffers back to the system, issue #17); fusion.constants (numbers only: GM for the units gate's
+    # orbit radius)
     allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version", "fusion.gaps",
-               "fusion.heap"}
+               "fusion.heap", "fusion.constants"}
     for path in (REPO / "logs").glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
@@ -1063,3 +1065,38 @@ def test_a_derived_field_of_the_wrong_length_fails_when_the_topic_is_added(rng):
     out.topic(S.TOPIC_TF, S.TF_MESSAGE, _times(299, 10_000_000), "eci", child_frame_id="body",
               rotation=logs.writer._ros_xyzw_rows(q))                # the right length is taken
     assert len(out.series) == 1 and len(out.series[0].payloads) == 299
+
+
+# a geostationary TLE (mean motion 1.0027 rev/day, e = 0.0001) and the default 500 km circular orbit's scale
+GEO_TLE = ("1 99998U 26001A   26350.50000000  .00000000  00000-0  00000-0 0  9990",
+           "2 99998   0.0500 100.0000 0001000   0.0000 100.0000  1.00270000    05")
+
+
+def test_units_gate_scales_with_the_orbit():
+    from logs.checks import orbit_field_scale
+    # the dipole falls as (R_E / r)^3: at 42,164 km (R_E 6,371 km) the field is 0.35 % of the ground's
+    lo, hi = orbit_field_scale(GEO_TLE[1])
+    assert lo == pytest.approx((6371.2 / 42164.0) ** 3, rel=0.01) and hi == pytest.approx(lo, rel=0.001)
+    assert orbit_field_scale(None) == (1.0, 1.0) and orbit_field_scale("2 garbage") == (1.0, 1.0)
+
+
+def test_a_geostationary_log_is_read_and_its_unit_errors_still_caught(tmp_path):
+    # IGRF at geostationary altitude is ~100-300 nT: the ground's 1 uT floor refused such a log as "not tesla"
+    from fusion.simulate import simulate
+    from fusion.types import Orbit
+    meas = simulate("orbit", duration_s=20.0, seed=1, tle=Orbit(*GEO_TLE))
+    med = float(np.median(np.linalg.norm(meas.b_body_T, axis=1)))
+    assert 50e-9 < med < 1e-6, med                          # the simulator's IGRF there, with the noise
+    write_log(tmp_path / "geo.mcap", meas)
+    got = read_log(tmp_path / "geo.mcap")
+    # rows the HMC5883L's ~92 nT LSB rounds to all-zero are the reader's "driver placeholder" NaN (counted)
+    kept = np.all(np.isfinite(got.b_body_T), axis=1)
+    assert got.orbit is not None and np.array_equal(got.b_body_T[kept], meas.b_body_T[kept])
+    assert int((~kept).sum()) == got.notes["mag_zero"] < 0.05 * len(kept)
+    assert not any("not tesla" in w or "geomagnetic" in w for w in log_info(tmp_path / "geo.mcap")["warnings"])
+    # the same field logged in gauss (x 1e4) or nT (x 1e9) is still refused, naming the unit at that orbit
+    for unit, scale in (("gauss", 1e4), ("nanotesla", 1e9)):
+        bad = dataclasses.replace(meas, b_body_T=meas.b_body_T * scale)
+        write_log(tmp_path / f"geo_{unit}.mcap", bad)
+        with pytest.raises(LogUnitsError, match=rf"at the orbit's altitudes.*looks like {unit}"):
+            read_log(tmp_path / f"geo_{unit}.mcap")
