@@ -39,12 +39,13 @@ class Run:
     meas: Optional[Measurements] = None     # the input (for the fused file's diagnostic topics)
 
 
-def read_log(path, *, site=None, imu_topic=None, mag_topic=None, mag_calibration=None) -> Measurements:
-    """A log as Measurements (``logs.reader.read_log``), with a magnetometer calibration file applied."""
+def read_log(path, *, site=None, orbit=None, imu_topic=None, mag_topic=None, mag_calibration=None) -> Measurements:
+    """A log as Measurements (``logs.reader.read_log``; ``orbit``, a ``fusion.types.Orbit``, replaces or supplies the
+    log's), with a magnetometer calibration file applied."""
     from fusion import heap
     heap.tune()                  # large arrays in their own mappings, given back when freed (fusion/heap.py)
     from logs.reader import read_log as _read
-    meas = _read(path, imu_topic=imu_topic, mag_topic=mag_topic, site=site)
+    meas = _read(path, imu_topic=imu_topic, mag_topic=mag_topic, site=site, orbit=orbit)
     if mag_calibration:
         from fusion.calibrate import apply_mag_calibration, load_mag_calibration
         meas = apply_mag_calibration(meas, load_mag_calibration(mag_calibration))

@@ -219,8 +219,8 @@ def position_source(meas: Measurements) -> str:
     if meas.site is not None:
         return "site"
     raise FusionError(f"{meas.source or 'log'}: expected a position for the reference field (a /gnss "
-                      f"NavSatFix topic, an 'orbit' or 'site' metadata record, or --site LAT,LON,ALT_M), "
-                      f"got none")
+                      f"NavSatFix topic, an 'orbit' or 'site' metadata record, --site LAT,LON,ALT_M on the ground "
+                      f"or --tle for an orbit), got none")
 
 
 def default_frame(meas: Measurements) -> str:

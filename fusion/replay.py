@@ -44,7 +44,7 @@ class StreamedRun:
         return _jsonable(d)
 
 
-def run_streamed(log, out, options=None, *, site=None, imu_topic=None, mag_topic=None, warn=None) -> StreamedRun:
+def run_streamed(log, out, options=None, *, site=None, imu_topic=None, mag_topic=None, warn=None, orbit=None) -> StreamedRun:
     """``fusion run --stream``: the fixed-lag smoother over a streamed replay of ``log`` at full speed, the
     estimates and their diagnostic topics written to ``out`` as they come (``fusion.live.Recorder``);
     progress on stderr.
@@ -54,7 +54,7 @@ def run_streamed(log, out, options=None, *, site=None, imu_topic=None, mag_topic
     for flag, on in (("noise_from_log", options.noise_from_log), ("hard_iron", options.hard_iron)):
         if on:
             raise ConfigError(f"--stream: --{flag.replace('_', '-')} needs the whole log; run without --stream")
-    stream, first, parts, probe = open_stream(log, site=site, imu_topic=imu_topic, mag_topic=mag_topic)
+    stream, first, parts, probe = open_stream(log, site=site, imu_topic=imu_topic, mag_topic=mag_topic, orbit=orbit)
     setup = resolve(probe, options)
     for w in setup.warnings if warn is not None else ():
         warn(w)

@@ -164,7 +164,7 @@ def read_gnss(scan: McapScan, topic: str, notes: dict) -> Optional[GnssTrack]:
 
 def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] = None,
              gnss_topic: Optional[str] = None, site: Optional[Site] = None,
-             scan: Optional[McapScan] = None) -> Measurements:
+             scan: Optional[McapScan] = None, orbit: Optional[Orbit] = None) -> Measurements:
     """Read an input log (the log contract in ``logs/__init__``) into ``Measurements``.
 
     ``notes`` keys: ``topics`` (role -> topic), ``gyro_duplicates``, ``mag_duplicates``, ``mag_nan``
@@ -173,7 +173,8 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
     ``gyro_gaps`` / ``mag_gaps`` ([start_s, length_s] each) with ``*_gap_count``, ``gyro_invalid``,
     ``mag_invalid``, ``mag_zero``, ``gyro_saturated`` and ``gyro_saturation_level_rad_s`` (module
     docstring), ``gnss_no_fix``, ``truncated`` (bool), ``summary_missing`` (bool),
-    ``scenario`` (the metadata record, when present), ``site_source``, ``warnings`` (list of str).
+    ``scenario`` (the metadata record, when present), ``site_source``, ``orbit_source`` ('argument',
+    'metadata' or None), ``warnings`` (list of str). ``orbit``: the orbit, replacing the metadata's.
     Raises LogError / LogUnitsError with one line naming the file, what was expected and what came.
     ``scan``: this file's ``scan_mcap`` already made (a caller reading one file twice walks it once).
     """
@@ -216,7 +217,10 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
         notes["warnings"].append(f"{scan.path}: topic {mag_topic_!r}: every magnetometer sample is NaN")
 
     meta = scan.metadata_dict()
-    orbit = orbit_from_metadata(scan.path, meta["orbit"]) if "orbit" in meta else None
+    notes["orbit_source"] = "argument" if orbit is not None else None
+    if orbit is None and "orbit" in meta:
+        orbit = orbit_from_metadata(scan.path, meta["orbit"])
+        notes["orbit_source"] = "metadata"
     check_units(scan.path, gyro_topic, omega, mag_topic_, b_body_T, orbit.tle_line2 if orbit else None)
 
     site_ = site

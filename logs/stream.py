@@ -12,7 +12,7 @@ import numpy as np
 
 from fusion.errors import ConfigError, LogError
 from fusion.gaps import gap_steps
-from fusion.types import Measurements, Site, Truth
+from fusion.types import Measurements, Orbit, Site, Truth
 
 from . import schemas as S
 from .checks import MAX_GAPS_LISTED, check_units, gyro_rows, mag_rows, ordered_by_stamp
@@ -73,7 +73,8 @@ class LogStream:
     """
 
     def __init__(self, path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] = None,
-                 gnss_topic: Optional[str] = None, site: Optional[Site] = None, part_messages: int = 200_000):
+                 gnss_topic: Optional[str] = None, site: Optional[Site] = None, part_messages: int = 200_000,
+                 orbit: Optional[Orbit] = None):
         if part_messages < 1:
             raise ConfigError(f"part_messages: expected >= 1, got {part_messages}")
         self.part_messages = int(part_messages)
@@ -104,7 +105,7 @@ class LogStream:
         if self.site is None and "site" in meta:
             self.site = site_from_metadata(name, meta["site"])
             notes["site_source"] = "metadata"
-        self.orbit = orbit_from_metadata(name, meta["orbit"]) if "orbit" in meta else None
+        self.orbit = orbit if orbit is not None else (orbit_from_metadata(name, meta["orbit"]) if "orbit" in meta else None)
         if "scenario" in meta:
             notes["scenario"] = meta["scenario"]
         self.gnss = read_gnss(head, gnss_topic_, notes) if gnss_topic_ else None

@@ -261,3 +261,32 @@ def test_nothing_below_the_cli_imports_it_or_argparse():
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             offenders += [f"{rel}: {n}" for n in names if n == "argparse" or n == "fusion.cli" or n.startswith("fusion.cli.")]
     assert not offenders, offenders
+
+
+def test_tle_gives_an_orbit_to_a_log_that_carries_none(tmp_path, capsys):
+    # another simulator's orbit log: gyro and magnetometer (and here the truth, to score), no orbit record, no
+    # GNSS track. Without a position it is refused, naming --tle; with the orbit's TLE it runs exactly as the
+    # same log carrying its orbit does (the same IGRF along the same orbit), in memory and streamed
+    import dataclasses
+    from fusion.simulate import simulate
+    from logs.writer import write_log
+    meas = simulate("orbit", duration_s=200.0, seed=4)
+    tle = meas.orbit.tle_line1 + "|" + meas.orbit.tle_line2
+    write_log(tmp_path / "own.mcap", dataclasses.replace(meas, gnss=None))        # its position: the orbit record
+    write_log(tmp_path / "bare.mcap", dataclasses.replace(meas, orbit=None, gnss=None, notes={}))
+    assert main(["run", str(tmp_path / "bare.mcap"), "-o", str(tmp_path / "x.mcap"), "--no-check"]) == 2
+    err = capsys.readouterr().err
+    assert "expected a position for the reference field" in err and "--tle" in err
+    runs = {}
+    for name, extra in (("own", []), ("bare", ["--tle", tle])):
+        js = tmp_path / f"{name}.json"
+        assert main(["run", str(tmp_path / f"{name}.mcap"), "-o", str(tmp_path / f"{name}.out.mcap"), "--no-check",
+                     "--json", str(js)] + extra) == 0
+        runs[name] = json.loads(js.read_text())
+    assert runs["bare"]["accuracy"]["attitude_rms_deg"] == runs["own"]["accuracy"]["attitude_rms_deg"]
+    assert runs["bare"]["gyro_bias_final_deg_h"] == runs["own"]["gyro_bias_final_deg_h"]
+    assert main(["run", str(tmp_path / "bare.mcap"), "-o", str(tmp_path / "s.mcap"), "--estimator", "fixed-lag",
+                 "--stream", "--tle", tle]) == 0
+    capsys.readouterr()
+    assert main(["run", str(tmp_path / "bare.mcap"), "-o", str(tmp_path / "y.mcap"), "--tle", "not a TLE"]) == 2
+    assert "--tle: expected a file (or 'LINE1|LINE2') with two TLE lines, got 0 lines" in capsys.readouterr().err

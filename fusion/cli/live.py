@@ -10,7 +10,7 @@ import threading
 from typing import Optional
 
 from fusion.cli.common import print_warnings
-from fusion.cli.options import run_options, site_of
+from fusion.cli.options import orbit_arg, run_options, site_of
 from fusion.errors import ConfigError
 
 def parse_speed(text: str) -> Optional[float]:
@@ -69,7 +69,7 @@ def cmd_live(args) -> int:
             raise ConfigError(f"--record {args.record}: expected an output other than the input log, got the input itself")
         source, setup, recorder_class, source_sinks = open_source(
             args.log, run_options(args), serial=_serial_options(args), seed=args.seed, site=site_of(args),
-            warn=lambda w: print_warnings([w]))
+            warn=lambda w: print_warnings([w]), orbit=orbit_arg(args))
         config = setup.config
         recorder = recorder_class(args.record, f"{options.estimator} (live)", config.frame) if args.record else None
         dash = RichDashboard() if sys.stdout.isatty() else PlainDashboard()
@@ -137,6 +137,8 @@ def add_parser(sub) -> None:
     s.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"Foxglove server port (default {DEFAULT_PORT})")
     s.add_argument("--seed", type=int, default=0, help="simulated stream: scenario seed (default 0)")
     s.add_argument("--site", default=None, help="LAT,LON,ALT_M for the reference field of a ground log without one")
+    s.add_argument("--tle", default=None, metavar="TLE",
+                   help="the orbit of a log that carries none (a file with its two TLE lines, or 'LINE1|LINE2')")
     s.add_argument("--frame", default=None, choices=["eci", "ned", "enu"], help="reference frame (default from the log)")
     s.add_argument("--gyro", default=None, help="gyro profile (default: the log's, else mpu6050)")
     s.add_argument("--mag", default=None, help="magnetometer profile (default: the log's, else hmc5883l)")

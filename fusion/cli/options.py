@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from fusion.cli.common import print_warnings
 
@@ -9,6 +11,9 @@ from fusion.cli.common import print_warnings
 def add_estimation_options(s) -> None:
     """Options shared by the commands that estimate (run, compare)."""
     s.add_argument("--site", default=None, help="LAT,LON,ALT_M for the reference field (ground tests)")
+    s.add_argument("--tle", default=None, metavar="TLE",
+                   help="the orbit (a file with its two TLE lines, or 'LINE1|LINE2') for the reference field along it: "
+                        "a log that carries no orbit (another simulator's), or to replace the log's own")
     s.add_argument("--frame", default=None, choices=["eci", "ned", "enu"], help="reference frame (default from the log)")
     s.add_argument("--imu-topic", default=None)
     s.add_argument("--mag-topic", default=None)
@@ -61,6 +66,22 @@ def run_options(args):
                       gyro_time_offset=getattr(args, "gyro_time_offset", None))
 
 
+def orbit_of(tle: str):
+    """``--tle`` (a file with two TLE lines, or 'LINE1|LINE2') as an Orbit."""
+    from fusion.errors import ConfigError
+    from fusion.types import Orbit
+    lines = Path(tle).read_text().strip().splitlines() if os.path.exists(tle) else tle.split("|")
+    lines = [ln.rstrip() for ln in lines if ln.startswith(("1 ", "2 "))]
+    if len(lines) != 2:
+        raise ConfigError(f"--tle: expected a file (or 'LINE1|LINE2') with two TLE lines, got {len(lines)} lines")
+    return Orbit(lines[0], lines[1])
+
+
+def orbit_arg(args):
+    """``--tle`` as an Orbit (None when not given)."""
+    return orbit_of(args.tle) if getattr(args, "tle", None) else None
+
+
 def site_of(args):
     """``--site`` as a Site (None when not given)."""
     from fusion.frames import parse_site
@@ -70,8 +91,8 @@ def site_of(args):
 def read_for_run(args):
     """The log of ``run`` / ``compare`` (with ``--mag-calibration`` applied)."""
     from fusion import api
-    return api.read_log(args.log, site=site_of(args), imu_topic=args.imu_topic, mag_topic=args.mag_topic,
-                        mag_calibration=getattr(args, "mag_calibration", None))
+    return api.read_log(args.log, site=site_of(args), orbit=orbit_arg(args), imu_topic=args.imu_topic,
+                        mag_topic=args.mag_topic, mag_calibration=getattr(args, "mag_calibration", None))
 
 
 def resolve_setup(meas, args):

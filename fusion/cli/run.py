@@ -6,7 +6,7 @@ from pathlib import Path
 
 from fusion import timing
 from fusion.cli.common import Progress, output_path, print_warnings, table
-from fusion.cli.options import add_estimation_options, read_for_run, run_options, site_of
+from fusion.cli.options import add_estimation_options, orbit_arg, read_for_run, run_options, site_of
 from fusion.errors import ConfigError, FusionError
 
 
@@ -71,7 +71,7 @@ def _cmd_run_streamed(args, out) -> int:
     if args.mag_calibration:
         raise ConfigError("--stream: --mag-calibration needs the whole log; run without --stream")
     res = run_streamed(args.log, out, run_options(args), site=site_of(args), imu_topic=args.imu_topic,
-                       mag_topic=args.mag_topic, warn=lambda w: print_warnings([w]))
+                       mag_topic=args.mag_topic, warn=lambda w: print_warnings([w]), orbit=orbit_arg(args))
     print(res.summary.format(), flush=True)
     if args.json:
         from fusion.report import emit_json

@@ -4,16 +4,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from fusion.cli.options import orbit_of
 from fusion.errors import ConfigError
-
-
-def _orbit_of(tle: str):
-    from fusion.types import Orbit
-    lines = Path(tle).read_text().strip().splitlines() if os.path.exists(tle) else tle.split("|")
-    lines = [ln for ln in lines if ln.startswith(("1 ", "2 "))]
-    if len(lines) != 2:
-        raise ConfigError(f"--tle: expected a file (or 'LINE1|LINE2') with two TLE lines, got {len(lines)} lines")
-    return Orbit(lines[0], lines[1])
 
 
 def cmd_simulate(args) -> int:
@@ -23,7 +15,7 @@ def cmd_simulate(args) -> int:
     out = Path(args.output)
     if not out.parent.exists():
         raise ConfigError(f"-o {out}: expected an existing output folder, got none at {out.parent}")
-    tle = _orbit_of(args.tle) if args.tle else None
+    tle = orbit_of(args.tle) if args.tle else None
     dg, dm = DEFAULT_PROFILES.get(args.scenario, ("mpu6050", "hmc5883l"))
     gp, mp = get_gyro_profile(args.gyro or dg), get_mag_profile(args.mag or dm)
     if args.noise:                 # --noise NOISE.yaml: the characterised numbers replace the profile's

@@ -473,17 +473,18 @@ class LiveSession:
             gated=self.gated())
 
 
-def open_source(log=None, options=None, *, serial=None, seed: int = 0, site=None, warn=None):
+def open_source(log=None, options=None, *, serial=None, seed: int = 0, site=None, warn=None, orbit=None):
     """(source, Setup, recorder class, extra sinks) of a live session: a board on a serial port
     (``serial``, a ``fusion.live.serial.SerialOptions``), a log streamed from disk (``log``), else the
     simulated orbit stream (``seed``); the configuration is ``options`` (``RunOptions``) resolved against
-    the source's first data (``fusion.estimators.setup.resolve``); ``warn`` gets each setup warning."""
+    the source's first data (``fusion.estimators.setup.resolve``); ``warn`` gets each setup warning;
+    ``orbit`` replaces or supplies a log's orbit (``--tle``)."""
     options = options or RunOptions()
     if serial is not None:              # fusion/live/serial.py
         return open_serial_source(serial, options, site=site, warn=warn)
     if log:
         # streamed from disk in bounded memory (StreamReplay): a day-long log replays like a short one
-        stream, first, parts, probe = open_stream(log, site=site)
+        stream, first, parts, probe = open_stream(log, site=site, orbit=orbit)
         setup = resolve(probe, options)
         source = StreamReplay(stream, setup.config.frame, first_part=first, parts=parts)
     else:

@@ -181,10 +181,10 @@ class StreamReplay:
         return True
 
 
-def open_stream(log, *, site=None, imu_topic=None, mag_topic=None):
+def open_stream(log, *, site=None, imu_topic=None, mag_topic=None, orbit=None):
     """(LogStream, its first part, the rest of the parts, a probe Measurements for the configuration)."""
     from logs.stream import LogStream
-    stream = LogStream(log, imu_topic=imu_topic, mag_topic=mag_topic, site=site)
+    stream = LogStream(log, imu_topic=imu_topic, mag_topic=mag_topic, site=site, orbit=orbit)
     parts = stream.parts()
     first = next(parts, None)
     if first is None:
