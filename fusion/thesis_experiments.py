@@ -60,6 +60,7 @@ import numpy as np
 if TYPE_CHECKING:   # scipy is imported where used: `fusion --help` registers the thesis command
     from scipy.spatial.transform import Rotation
 
+from fusion.defaults import THESIS_DEFAULT_SEED as DEFAULT_SEED, THESIS_QUICK_DRIFT_S as QUICK_DRIFT_S  # noqa: F401
 from fusion.errors import ConfigError, FusionError
 from fusion.thesis_bounds import (bias_bound_rad_s, bias_mean_bound_rad_s, gyro_only_expected_heading,
                                   heading_bound, p_efficient_bias, prob_record_std_at_most)
@@ -71,8 +72,6 @@ GYRO_RATE_HZ = 20.0                       # 50 ms sampling (the mpu6050's 5 Hz l
 MAG_RATE_HZ = 20.0
 STATIC_RECORD_S = 90.0                    # figures 5.29-5.31
 DRIFT_S = 3600.0                          # the one-hour static drift test
-QUICK_DRIFT_S = 600.0                     # --quick
-DEFAULT_SEED = 0
 GYRO_PROFILE = "mpu6050"
 MAG_PROFILE = "hmc5883l"
 STATIC_ESTIMATORS = ("thesis-kf", "mekf", "isam2")

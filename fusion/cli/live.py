@@ -113,8 +113,7 @@ def cmd_live(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from fusion.live import DEFAULT_HOST, DEFAULT_PORT, LIVE_ESTIMATORS
-    from fusion.live.serial import DEFAULT_BAUD, DEFAULT_PERIOD_S
+    from fusion.defaults import DEFAULT_BAUD, DEFAULT_HOST, DEFAULT_PERIOD_S, DEFAULT_PORT, LIVE_ESTIMATORS
     s = sub.add_parser(
         "live", help="real-time estimation of a log replay or a simulated orbit stream, with a dashboard "
                      "and an optional Foxglove stream",

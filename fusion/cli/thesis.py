@@ -11,11 +11,12 @@ import sys
 from pathlib import Path
 
 from fusion.errors import ConfigError
-from fusion.thesis_experiments import DEFAULT_SEED, QUICK_DRIFT_S, run_thesis
+from fusion.defaults import THESIS_DEFAULT_SEED as DEFAULT_SEED, THESIS_QUICK_DRIFT_S as QUICK_DRIFT_S
 
 
 def cmd_thesis(args) -> int:
     from fusion.report import emit_json
+    from fusion.thesis_experiments import run_thesis
     from fusion.thesis_report import format_table, write_figures
     if args.json not in (None, "-") and not Path(args.json).parent.exists():
         raise ConfigError(f"--json {args.json}: expected an existing folder, got none at {Path(args.json).parent}")

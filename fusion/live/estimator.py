@@ -13,7 +13,7 @@ from fusion.errors import ConfigError
 from fusion.live.problem import StreamProblem
 from fusion.live.propagate import Propagator, SampleRows
 
-LIVE_ESTIMATORS = ("fixed-lag", "isam2")
+from fusion.defaults import LIVE_ESTIMATORS  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)

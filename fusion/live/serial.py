@@ -68,6 +68,7 @@ from fusion.errors import ConfigError, LogError
 from fusion.live.line_clock import LineClock
 from fusion.live.recorder import Recorder
 from fusion.live.sources import Block, _with_reference
+from fusion.defaults import DEFAULT_BAUD, DEFAULT_PERIOD_S  # noqa: F401 (re-exported)
 
 BLOCK_S = 0.5                    # lines handed to the session per block
 HANDOVER_MARGIN_S = 0.005       # a block is handed over this long after its end (a line stamped just before)
@@ -76,8 +77,6 @@ REOPEN_EVERY_S = 0.25            # reopen attempts while the device is away
 MAX_LINE_BYTES = 1024            # longer without a newline: a flood of noise, discarded as partial
 GROUND_ALIGN_WINDOW_S = 5.0
 REFERENCE_EVERY_S = 3600.0       # the site's IGRF reference is recomputed this often
-DEFAULT_BAUD = 9600              # the thesis firmware's
-DEFAULT_PERIOD_S = 0.05
 
 
 def _open_port(port: str, baud: int):
