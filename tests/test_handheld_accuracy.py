@@ -80,7 +80,7 @@ def test_handheld_walk_with_defaults_is_consistent():
     z, tilt = _check_consistency(err, cov, "seed 3, 60 s")
     nees = float(np.mean(np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err)))
     # per dof within [0.1, 3]: below 0.1 the covariance would be so wide it says nothing (the measured
-    # tilt sigma is ~2x its error here: gravity's sigma is only ever widened, setup._gravity_sigma)
+    # tilt sigma is ~2x its error here: a walk's gravity sigma is at or above the default, setup._gravity_sigma)
     assert 0.1 < nees / 3.0 < 3.0
     # the tilt is what gravity gives (test_gravity_velocity: ~0.3 deg on a walk): < 1 deg
     assert math.degrees(float(np.sqrt(np.mean(np.sum(err[:, :2] ** 2, axis=1))))) < 1.0

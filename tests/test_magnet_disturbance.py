@@ -12,6 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusion import api
+from fusion.estimators import EstimatorConfig
 from fusion.estimators.mekf import MEKFConfig, run_mekf
 from fusion.estimators.problem import build_problem
 from fusion.estimators.setup import RunOptions, resolve
@@ -61,7 +62,10 @@ def test_mekf_rejects_a_magnet_by_its_dip(magnet):
     # 3.5x below following the turned field (10.7 deg, below)
     rms_seg = float(np.sqrt(np.nanmean(e[seg] ** 2)))
     assert rms_seg < 3.0, rms_seg
-    cfg = run.setup.config.replace(mag_dip_gate_deg=0.0)      # the same filter without the test
+    # the same filter without the test, with the gate-derived gravity sigma (1.75 deg): this log's quiet windows
+    # tighten it to ~0.3 deg (setup._gravity_sigma), and gravity held that tightly keeps the tilt off the magnet's
+    # turned field on its own (measured 1.9 deg without the dip test), so the test's own effect is seen at 1.75
+    cfg = run.setup.config.replace(mag_dip_gate_deg=0.0, gravity_sigma_rad=EstimatorConfig().gravity_sigma_rad)
     e_off = _errors_deg(run_mekf(build_problem(meas, cfg), meas, cfg), meas)
     rms_off = float(np.sqrt(np.nanmean(e_off[seg] ** 2)))
     assert rms_off > 2.0 * rms_seg and rms_off > 4.0, (rms_off, rms_seg)

@@ -213,7 +213,25 @@ def test_the_gravity_sigma_row_of_an_unknown_sensor():
     rows = {m.name: m for m in st.model}
     assert "estimated from this log" in rows["gravity_sigma"].source
     assert st.config.gravity_sigma_rad == pytest.approx(math.radians(rows["gravity_sigma"].value))
-    assert st.config.gravity_sigma_rad >= EstimatorConfig().gravity_sigma_rad      # only ever widened
+    assert st.config.gravity_sigma_rad >= EstimatorConfig().gravity_sigma_rad      # a walk's: above the default
     # the same log with its profile named keeps the default, said to be one
     named = resolve(simulate("handheld", duration_s=40.0, seed=SEED), RunOptions(frame="enu"))
     assert {m.name: m for m in named.model}["gravity_sigma"].source.startswith("default")
+
+
+
+def test_a_quiet_logs_gravity_sigma_tightens_to_the_accelerometers_floor():
+    # a hand rotation about the sensor itself (tests/test_fast_rotation.py: no linear acceleration, a 0.05 m/s^2
+    # accelerometer bias) at a 60 deg/s peak: the attitude-free estimate reads 0.06 deg; times its low reading
+    # (1.65) it is still below an accelerometer's residual bias over g, 0.05 / 9.81 = 0.29 deg, which it gets:
+    # tighter than the gate-derived 1.75 deg default, never tighter than what the accelerometer itself allows
+    from fusion.estimators import problem
+    from fusion.estimators.setup import GRAVITY_SIGMA_LOW_READING
+    from tests.test_fast_rotation import fast_rotation_log
+    meas = fast_rotation_log(peak_deg_s=60.0, duration_s=40.0)
+    st = resolve(meas, RunOptions(frame="ned"))
+    row = {m.name: m for m in st.model}["gravity_sigma"]
+    assert row.source.startswith("estimated from this log") and f"x {GRAVITY_SIGMA_LOW_READING:g}" in row.source
+    floor = 0.05 / problem.local_gravity_m_s2(meas)
+    assert st.config.gravity_sigma_rad == pytest.approx(floor, rel=1e-9)
+    assert st.config.gravity_sigma_rad < EstimatorConfig().gravity_sigma_rad

@@ -69,6 +69,10 @@ AUTO_EXCITATION_RATIO = 10.0
 # a 300 deg/s turn (16) stays off and loses 0.5 deg. The simulated orbits, the named handheld walk (4.5) and
 # the phone trials (5.2, 7.9) stay off.
 AUTO_AIDING_RATIO = 20.0
+# the attitude-free estimate of the gravity windows' direction error (noise_id.gravity_direction_sigma) reads low
+# under periodic motion by up to this factor (measured against truth: 1.65x on the simulated walk, 1.25x on
+# BROAD): below the default it tightens the MEKF's gravity sigma only times this (_gravity_sigma)
+GRAVITY_SIGMA_LOW_READING = 1.65
 # magnetic-disturbance gates against the local field (VQF's thresholds, Laidig & Seel 2023: magNormTh 0.1,
 # magDipTh 10 deg, magCurrentTau 0.05 s ~ a 0.1 s moving mean, magMinUndisturbedTime 0.5 s,
 # magMaxRejectionTime 60 s); fusion/estimators/gates.py and graph.GraphBuilder._dip_gate
@@ -472,14 +476,29 @@ def _gravity_sigma(meas: Measurements, base: EstimatorConfig, kf_dt_s: float, fr
     if est is None:
         return dataclasses.replace(default, source=default.source + f" (fewer than {noise_id.GRAVITY_MIN_WINDOWS} "
                                    "windows in motion to estimate it)"), None
-    # only ever widened: the half-window model takes the velocities at a window's start, middle and end as
-    # independent, and periodic motion breaks that (measured against truth: 1.65x low on the simulated walk,
-    # 1.25x low on BROAD's hand-held rotation), so an estimate below the gate-derived default is not trusted
-    # to tighten it; above it (violent motion: horizontal accelerations the magnitude gate cannot see) it is
+    # the half-window model takes the velocities at a window's start, middle and end as independent, and
+    # periodic motion breaks that: it reads low (measured against truth: 1.65x on the simulated walk, 1.25x on
+    # BROAD's hand-held rotation). So below the gate-derived default the estimate tightens it only times the
+    # larger of those, GRAVITY_SIGMA_LOW_READING, and never below an accelerometer's residual bias over g (the
+    # rest windows' sigma). Measured, MEKF every sample (fusion run defaults): BROAD 02 / 05 (estimates 0.32 /
+    # 0.27 deg -> 0.53 / 0.45) RMSE 2.35 / 1.35 -> 2.04 / 1.10 deg, tilt 1.43 / 0.68 -> 0.89 / 0.50; the phone
+    # trial without disturbance (1.0 -> 1.65) 4.00 -> 3.93 deg; the disturbed one (1.4 x 1.65 above the default:
+    # kept) and the walk (above the default: used as is) unchanged. Above the default (violent motion: horizontal
+    # accelerations the magnitude gate cannot see) the estimate is used as it is, as before.
     if est.value <= base.gravity_sigma_rad:
-        return dataclasses.replace(default, source=default.source + f" (estimated from this log: "
-                                   f"{math.degrees(est.value):.2g} +- {math.degrees(est.sigma):.1g} deg, {est.method}, "
-                                   f"{est.windows} windows; below the default, which is kept)"), None
+        floor = ACCEL_SIGMA_M_S2 / problem.local_gravity_m_s2(meas)
+        tightened = max(est.value * GRAVITY_SIGMA_LOW_READING, floor)
+        what = (f"{math.degrees(est.value):.2g} +- {math.degrees(est.sigma):.1g} deg, {est.method}, {est.windows} "
+                f"windows")
+        if tightened < base.gravity_sigma_rad:
+            return ModelNumber("gravity_sigma", math.degrees(tightened), "deg",
+                               f"estimated from this log ({what}) x {GRAVITY_SIGMA_LOW_READING:g}, its low reading "
+                               f"under periodic motion (at least an accelerometer's residual bias over g, "
+                               f"{math.degrees(floor):.2f} deg)", math.degrees(est.sigma) * GRAVITY_SIGMA_LOW_READING), \
+                tightened
+        return dataclasses.replace(default, source=default.source + f" (estimated from this log: {what}; x "
+                                   f"{GRAVITY_SIGMA_LOW_READING:g} for its low reading, not below the default, "
+                                   f"which is kept)"), None
     return ModelNumber("gravity_sigma", math.degrees(est.value), "deg", f"estimated from this log ({est.method}, "
                        f"{est.windows} windows)", math.degrees(est.sigma)), est.value
 
