@@ -115,8 +115,32 @@ def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def chi2_band_of_mean(dof: int, n: int, prob: float = 0.95) -> tuple[float, float]:
-    """Two-sided band of the mean of n independent chi-square(dof) values divided by n."""
+def effective_samples(x: np.ndarray) -> float:
+    """How many independent values the mean of the correlated series ``x`` is worth: n / tau, tau its integrated
+    autocorrelation time 1 + 2 sum_k rho(k), summed over the smallest window M with M >= 5 tau(M) (Sokal's
+    automatic window; the autocorrelation from an FFT). A run's NEES values are correlated over the errors'
+    correlation time (the bias's wander, the field's sweep), so their mean scatters far more than n independent
+    chi-square values would say."""
+    x = np.asarray(x, dtype=float)
+    n = len(x)
+    if n < 8:
+        return float(n)
+    x = x - x.mean()
+    f = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    if not acf[0] > 0:
+        return float(n)
+    acf = acf / acf[0]
+    taus = 1.0 + 2.0 * np.cumsum(acf[1:])                  # tau(M), M = 1 .. n-1
+    m = np.arange(1, n)
+    ok = np.nonzero(m >= 5.0 * taus)[0]
+    tau = float(taus[ok[0]]) if len(ok) else float(taus[-1])
+    return float(n / max(tau, 1.0))
+
+
+def chi2_band_of_mean(dof: int, n: float, prob: float = 0.95) -> tuple[float, float]:
+    """Two-sided band of the mean of n independent chi-square(dof) values divided by n (n may be an
+    effective, non-integer count: ``effective_samples``)."""
     from scipy.stats import chi2
     lo = chi2.ppf((1 - prob) / 2, dof * n) / n
     hi = chi2.ppf(1 - (1 - prob) / 2, dof * n) / n
@@ -150,6 +174,10 @@ def accuracy(est: Estimate, meas: Measurements) -> dict | None:
         "nees_mean": float(np.mean(e_nees)),
         "nees_samples": int(settled.sum()),
     }
+    # the band the mean of a consistent run would fall in, for this run's correlated values
+    n_eff = effective_samples(e_nees)
+    out["nees_effective_samples"] = n_eff
+    out["nees_band95"] = list(chi2_band_of_mean(3, n_eff, 0.95))
     if truth.bias_t_ns is not None:
         sum2, n = np.zeros(3), 0
         for a in range(0, len(est.t_ns), BLOCK_ROWS):
@@ -352,6 +380,16 @@ def _jsonable(x):
     return x
 
 
+def _band_text(acc: dict) -> str:
+    """'; 95 % band 2.2-3.9 for ~27 independent values: inside' for the NEES row (empty without a band)."""
+    band, n_eff = acc.get("nees_band95"), acc.get("nees_effective_samples")
+    if not band or not n_eff:
+        return ""
+    where = "inside" if band[0] <= acc["nees_mean"] <= band[1] else "OUTSIDE: the covariance is " + (
+        "too small" if acc["nees_mean"] > band[1] else "too large")
+    return f"; 95 % band {band[0]:.2f}-{band[1]:.2f} for this run's ~{n_eff:.0f} independent values: {where}"
+
+
 def summary_rows(s: dict) -> list[tuple[str, str]]:
     """The run summary as (label, text) rows: what `fusion run` prints and `fusion report` shows."""
     rows = [("estimator", f"{s['estimator']} (frame {s['frame']}, {s['epochs']} epochs over {s['duration_s']:.0f} s)"),
@@ -368,7 +406,7 @@ def summary_rows(s: dict) -> list[tuple[str, str]]:
     if acc:
         rows += [("attitude error (smoothed)", f"RMS {acc['attitude_rms_deg']:.3f} deg, max {acc['attitude_max_deg']:.3f} "
                                                 f"deg after {acc['settle_after_s']:.0f} s (RMS over all {acc['attitude_rms_all_deg']:.3f})"),
-                 ("NEES mean", f"{acc['nees_mean']:.2f} (3 if consistent)")]
+                 ("NEES mean", f"{acc['nees_mean']:.2f} (3 if consistent{_band_text(acc)})")]
         if "bias_error_final_deg_h" in acc:
             rows.append(("bias error [deg/h]", _fmt3(acc["bias_error_final_deg_h"], "{:+.2f}")))
         ad = s.get("accuracy_per_sample")

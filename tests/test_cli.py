@@ -290,3 +290,22 @@ def test_tle_gives_an_orbit_to_a_log_that_carries_none(tmp_path, capsys):
     capsys.readouterr()
     assert main(["run", str(tmp_path / "bare.mcap"), "-o", str(tmp_path / "y.mcap"), "--tle", "not a TLE"]) == 2
     assert "--tle: expected a file (or 'LINE1|LINE2') with two TLE lines, got 0 lines" in capsys.readouterr().err
+
+
+def test_a_geostationary_log_isam2_says_unobservable_and_batch_fails_in_one_line(tmp_path, capsys):
+    # IGRF at geostationary altitude (~100-250 nT) against a 200 nT magnetometer, no gravity: one field direction
+    # that hardly moves in 2 min fixes two axes at best. isam2 runs and says so; batch's whole-log solve meets
+    # a (nearly) indeterminate system, and says that in one line, naming what reports it instead
+    from fusion.simulate import simulate
+    from fusion.types import Orbit
+    from logs.writer import write_log
+    from tests.test_logs import GEO_TLE
+    write_log(tmp_path / "geo.mcap", simulate("orbit", duration_s=120.0, seed=1, tle=Orbit(*GEO_TLE), anonymous=True))
+    js = tmp_path / "geo.json"
+    assert main(["run", str(tmp_path / "geo.mcap"), "-o", str(tmp_path / "a.mcap"), "--no-check", "--json", str(js)]) == 0
+    s = json.loads(js.read_text())
+    assert "NOT observable" in s["observability"]["note"]
+    capsys.readouterr()
+    rc = main(["run", str(tmp_path / "geo.mcap"), "-o", str(tmp_path / "b.mcap"), "--estimator", "batch"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "unobservable" in err and "isam2 or mekf" in err, err

@@ -71,3 +71,21 @@ def test_quaternion_log_at_a_half_turn_and_at_the_identity():
     v = quat_log_wxyz(q)
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), [np.pi, 0.0, 0.0, np.pi], rtol=0, atol=1e-15)
     np.testing.assert_allclose(v, Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_rotvec(), rtol=0, atol=1e-15)
+
+
+def test_effective_samples_of_white_and_correlated_series():
+    # white noise: every value counts (Sokal's window estimate scatters by ~sqrt(2 M / n): a few %); an AR(1)
+    # series with coefficient a has tau = (1 + a) / (1 - a) = 19 for a = 0.9: n / 19 values' worth. The NEES
+    # band of a run (accuracy's nees_band95) is the chi-square band of that many values
+    from fusion.metrics import chi2_band_of_mean, effective_samples
+    rng = np.random.default_rng(3)
+    n = 20000
+    assert 0.85 * n < effective_samples(rng.standard_normal(n)) <= 1.15 * n
+    e = rng.standard_normal(n)
+    x = np.empty(n)
+    x[0] = e[0]
+    for i in range(1, n):
+        x[i] = 0.9 * x[i - 1] + e[i]
+    assert n / 19.0 * 0.75 < effective_samples(x) < n / 19.0 * 1.25
+    lo, hi = chi2_band_of_mean(3, n / 19.0)
+    assert lo < 3.0 < hi and hi - lo < 0.3                  # ~1050 values: 3 +- 0.15

@@ -203,7 +203,14 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
     try:
         Rs, bs, Ps, Pbs, iters, err, extra = run_with_big_stack(solve)
     except RuntimeError as exc:
-        raise EstimationError(f"batch solve failed on {meas.source or 'measurements'}: {exc}") from None
+        # GTSAM's message runs over a dozen lines: its first sentence, and what it means here
+        text = " ".join(str(exc).split())
+        first = text.split(". ")[0].rstrip(".")
+        hint = ""
+        if "Indeterminate linear system" in text:
+            hint = ("; the log leaves the attitude (nearly) unobservable for a whole-log solve, e.g. one field "
+                    "direction that hardly sweeps and no gravity: --estimator isam2 or mekf report it with their sigmas")
+        raise EstimationError(f"batch solve failed on {meas.source or 'measurements'}: {first}{hint}") from None
     for name, sec in seconds.items():          # FUSION_PROFILE phases (fusion/timing.py)
         timing.add(name, sec)
     if progress is not None:
