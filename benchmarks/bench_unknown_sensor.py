@@ -43,11 +43,23 @@ def _run(scenario: str, gyro: str, duration_s: float, seed: int, anonymous: bool
     acc = run.summary["accuracy_per_sample"]
     rw = next(m for m in run.setup.model if m.name == "gyro_bias_random_walk")
     out = {"rms": acc["attitude_rms_deg"], "axes": acc["attitude_rms_per_axis_deg"], "nees": acc["nees_mean"],
+           "band": acc.get("nees_band95"),
            "rw": float(rw.value), "rw_src": rw.source.split(":")[0], "wall": wall}
     for name in ("fixed-lag", "mekf"):     # the filters: where a wide prior or a small walk went wrong before
         a = estimate(meas, name, check=False, **frame).summary["accuracy_per_sample"]
         out[name] = (a["attitude_rms_deg"], a["nees_mean"])
     return out
+
+
+def _band(r: dict) -> str:
+    """The unnamed run's NEES band (fusion.metrics: the chi-square band of its effective sample count), and
+    whether its NEES is inside: the issue's 'NEES inside its 95 % band'."""
+    b = r.get("band")
+    if not b:
+        return "-"
+    where = "inside" if b[0] <= r["nees"] <= b[1] else ("OUTSIDE (too small a covariance)" if r["nees"] > b[1]
+                                                         else "OUTSIDE (too large)")
+    return f"{b[0]:.2f}-{b[1]:.2f}: {where}"
 
 
 def main(argv=None) -> int:
@@ -74,15 +86,17 @@ def main(argv=None) -> int:
                          fmt(anon["rms"] / named["rms"], ".2f"),
                          " / ".join(fmt(x, ".3f") for x in named["axes"]), " / ".join(fmt(x, ".3f") for x in anon["axes"]),
                          f"{fmt(named['nees'], '.2f')} / {fmt(anon['nees'], '.2f')}",
+                         _band(anon),
                          f"{named['rw']:.1e} / {anon['rw']:.1e} ({anon['rw_src']})",
                          f"{fmt(named['wall'], '.1f')} / {fmt(anon['wall'], '.1f')}")
                         + tuple(f"{fmt(named[e][0], '.4f')} / {fmt(anon[e][0], '.4f')} ({fmt(anon[e][1], '.1f')})"
                                 for e in ("fixed-lag", "mekf")))
             print(f"  {scenario} {gyro}: named {named['rms']:.4f}, unnamed {anon['rms']:.4f} deg", file=sys.stderr)
     print(md_table(["scenario", "gyro", "named RMS deg", "unnamed RMS deg", "ratio", "named axes deg",
-                    "unnamed axes deg", "NEES named / unnamed", "bias RW named / unnamed (source)",
+                    "unnamed axes deg", "NEES named / unnamed", "unnamed NEES 95 % band for the run",
+                    "bias RW named / unnamed (source)",
                     "isam2 wall s named / unnamed", "fixed-lag RMS deg named / unnamed (NEES)",
-                    "mekf RMS deg named / unnamed (NEES)"], rows, "llrrrllrllll"))
+                    "mekf RMS deg named / unnamed (NEES)"], rows, "llrrrllrlllll"))
     print()
     return 0
 
