@@ -145,7 +145,6 @@ def _decode_eager(scan: McapScan) -> None:
     channel whose schema or encodings ``decode_topic`` would refuse, or whose bytes do not decode, keeps
     its payloads (``eager_off``): ``decode_topic`` then raises its one-line error from them."""
     from . import schemas as S
-    from .cdr import decode
     if not scan.eager:
         return
     for cd in scan.channels.values():
@@ -156,18 +155,27 @@ def _decode_eager(scan: McapScan) -> None:
                 or cd.schema.encoding not in (S.SCHEMA_ENCODING, "ros2idl"):
             cd.eager_off = True
             continue
-        text = cd.schema.data.decode("utf-8", "replace") if cd.schema.encoding == S.SCHEMA_ENCODING else None
         try:
-            part = decode(cd.schema_name, cd.payloads, text, [f if isinstance(f, str) else f[0] for f in fields])
+            part = decode_eager_part(cd, fields)
         except Exception:                 # undecodable: decode_topic reports it from the payloads
             cd.eager_off = True
             continue
-        for f in fields:                  # (name, k): only its first k columns are used
-            if not isinstance(f, str):
-                part[f[0]] = np.ascontiguousarray(part[f[0]][:, :f[1]])
         cd.decoded.append(part)
         cd.decoded_n += len(cd.payloads)
         cd.payloads.clear()
+
+
+def decode_eager_part(cd, fields) -> dict:
+    """``logs.cdr.decode`` of a channel's kept payloads with ``scan_mcap(eager=...)``'s field specs: a field given as
+    (name, k) keeps its first k columns. Raises what the decoder raises."""
+    from . import schemas as S
+    from .cdr import decode
+    text = cd.schema.data.decode("utf-8", "replace") if cd.schema.encoding == S.SCHEMA_ENCODING else None
+    part = decode(cd.schema_name, cd.payloads, text, [f if isinstance(f, str) else f[0] for f in fields])
+    for f in fields:
+        if not isinstance(f, str):
+            part[f[0]] = np.ascontiguousarray(part[f[0]][:, :f[1]])
+    return part
 
 
 def _walk_file(buf, size: int, scan: McapScan) -> None:

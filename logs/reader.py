@@ -193,9 +193,7 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
 
     imu = decode_topic(scan, gyro_topic, S.IMU, "gyro", fields=GYRO_FIELDS)
     for cd in scan.topics()[gyro_topic]:          # decoded: the largest topic's bytes are not needed again
-        if cd.payloads is not None:
-            cd.payloads.clear()
-        cd.decoded = []
+        cd.payloads.clear()
     keep = ordered_by_stamp(imu, "gyro", notes, scan.path, gyro_topic)
     require_stamps(scan.path, gyro_topic, "gyro", keep)
     gyro_t_ns, omega, notes["gyro_invalid"], notes["gyro_nan"], accel = gyro_rows(imu, keep)

@@ -13,6 +13,7 @@ from fusion.errors import LogError
 from . import schemas as S
 from .cdr import decode
 from .mcap_scan import McapScan
+from .mcap_walk import decode_eager_part
 from .payloads import Payloads
 
 
@@ -78,9 +79,8 @@ def decode_topic(scan: McapScan, topic: str, schema_name: str, role: str, fields
         if cd.channel.message_encoding != S.MESSAGE_ENCODING:
             raise LogError(f"{scan.path}: topic {topic!r} ({role}): expected message encoding 'cdr', "
                            f"got {cd.channel.message_encoding!r}")
-        if cd.payloads is not None:
-            for block in cd.payloads.blocks():
-                payloads.add_block(*block)
+        for block in cd.payloads.blocks():
+            payloads.add_block(*block)
         log_times.append(cd.log_time_ns.array())
     if any(cd.decoded for cd in cds):
         return _join_decoded(scan, topic, cds, schema_name, role, fields, log_times)
@@ -95,32 +95,34 @@ def decode_topic(scan: McapScan, topic: str, schema_name: str, role: str, fields
     try:
         out = decode(schema_name, payloads, schema_text, fields)
     except Exception as exc:  # the mcap_ros2 fallback failed: bytes that fit no layout
-        detail = (str(exc).splitlines() or [type(exc).__name__])[0][:300]
-        raise LogError(f"{scan.path}: topic {topic!r} ({role}): expected decodable CDR {schema_name}, "
-                       f"got undecodable bytes ({detail})") from exc
+        raise _undecodable(scan, topic, role, schema_name, exc) from exc
     out["log_time_ns"] = np.concatenate(log_times) if len(log_times) != 1 else log_times[0]
     return out
+
+
+def _undecodable(scan: McapScan, topic: str, role: str, schema_name: str, exc: Exception) -> LogError:
+    """The one-line error for a topic's bytes that no CDR layout decodes."""
+    detail = (str(exc).splitlines() or [type(exc).__name__])[0][:300]
+    return LogError(f"{scan.path}: topic {topic!r} ({role}): expected decodable CDR {schema_name}, "
+                    f"got undecodable bytes ({detail})")
 
 
 def _join_decoded(scan: McapScan, topic: str, cds: list, schema_name: str, role: str, fields, log_times: list) -> dict:
     """``decode_topic`` of a topic that ``scan_mcap(eager=...)`` decoded chunk by chunk: each channel's parts
     (and its payloads that stayed, decoded now) copied in file order into arrays made once; the parts are
     consumed (each freed once copied: the topic's arrays exist about once, not twice)."""
-    eager = [f if isinstance(f, str) else f[0] for f in scan.eager.get(topic, ())]
+    eager = [f if isinstance(f, str) else f[0] for f in scan.eager[topic]]
     if fields is None or not set(fields) <= set(eager):
         raise ValueError(f"{topic}: decoded while scanning with fields {eager}; fields {fields} were asked for")
     parts = []
     for cd in cds:
         parts += cd.decoded
         cd.decoded = []
-        if cd.payloads:
-            text = cd.schema.data.decode("utf-8", "replace") if cd.schema.encoding == S.SCHEMA_ENCODING else None
+        if cd.payloads:                   # what eager decoding left (a chunk it could not decode)
             try:
-                parts.append(decode(schema_name, cd.payloads, text, fields))
+                parts.append(decode_eager_part(cd, scan.eager[topic]))
             except Exception as exc:
-                detail = (str(exc).splitlines() or [type(exc).__name__])[0][:300]
-                raise LogError(f"{scan.path}: topic {topic!r} ({role}): expected decodable CDR {schema_name}, "
-                               f"got undecodable bytes ({detail})") from exc
+                raise _undecodable(scan, topic, role, schema_name, exc) from exc
     keys = ["stamp_ns", "stamp_ok"] + [k for k in fields if k in parts[0]]
     n = sum(len(p["stamp_ns"]) for p in parts)
     out = {k: np.empty((n,) + parts[0][k].shape[1:], dtype=parts[0][k].dtype) for k in keys}
