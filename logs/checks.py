@@ -38,6 +38,7 @@ import numpy as np
 
 from fusion.errors import LogError, LogUnitsError
 from fusion.gaps import gap_steps
+from fusion.types import Orbit
 
 # Units gate (see module docstring). Thresholds are in SI units, tesla and rad/s.
 MAG_GATE_T = (1e-6, 1e-3)
@@ -165,21 +166,28 @@ def orbit_field_scale(tle_line2: Optional[str]) -> tuple[float, float]:
     return (R_EARTH_DIPOLE_M / r_a) ** 3, (R_EARTH_DIPOLE_M / r_p) ** 3
 
 
-def check_units(path: str, gyro_topic: str, omega_body_rad_s: np.ndarray, mag_topic: str,
-                b_body_T: np.ndarray, orbit_tle_line2: Optional[str] = None) -> None:
-    """Raise LogUnitsError for a magnetometer clearly not in tesla or a gyro clearly in deg/s. In orbit
-    (``orbit_tle_line2``, the log's TLE) the field's band shrinks with the dipole's (R_E / r)^3: at
-    geostationary altitude the Earth's field is ~100 nT, not 15-70 uT."""
-    median = mag_median_T(b_body_T)
+def earth_field_text(orbit_tle_line2: Optional[str]) -> str:
+    """'geomagnetic 15-70 uT', or its band at an orbit's altitudes (``orbit_field_scale``), for the units messages."""
+    if orbit_tle_line2 is None:
+        return "geomagnetic 15-70 uT"
     lo_f, hi_f = orbit_field_scale(orbit_tle_line2)
+    return f"geomagnetic {MAG_EARTH_T[0] * lo_f * 1e9:.3g}-{MAG_EARTH_T[1] * hi_f * 1e9:.3g} nT at the orbit's altitudes"
+
+
+def check_units(path: str, gyro_topic: str, omega_body_rad_s: np.ndarray, mag_topic: str,
+                b_body_T: np.ndarray, orbit: Optional[Orbit] = None) -> None:
+    """Raise LogUnitsError for a magnetometer clearly not in tesla or a gyro clearly in deg/s. In orbit
+    (``orbit``, the log's) the field's band shrinks with the dipole's (R_E / r)^3: at geostationary altitude
+    the Earth's field is ~100 nT, not 15-70 uT."""
+    median = mag_median_T(b_body_T)
+    tle2 = orbit.tle_line2 if orbit is not None else None
+    lo_f, hi_f = orbit_field_scale(tle2)
     gate = (MAG_GATE_T[0] * lo_f, MAG_GATE_T[1] * hi_f)
     if median is not None and not gate[0] <= median <= gate[1]:
         hint = guess_mag_unit(median / hi_f if median > gate[1] else median / lo_f) \
             or "unit not recognised (expected gauss, uT, mG or nT)"
-        where = ("geomagnetic 15-70 uT" if orbit_tle_line2 is None else
-                 f"geomagnetic {15e-6 * lo_f * 1e9:.3g}-{70e-6 * hi_f * 1e9:.3g} nT at the orbit's altitudes")
         raise LogUnitsError(
-            f"{path}: topic {mag_topic!r}: expected magnetic field in tesla ({where}; "
+            f"{path}: topic {mag_topic!r}: expected magnetic field in tesla ({earth_field_text(tle2)}; "
             f"median |B| within [{gate[0]:g}, {gate[1]:g}] T), got median |B| = {median:.6g}; {hint}")
     p99 = gyro_p99_rad_s(omega_body_rad_s)
     if p99 is not None and p99 >= GYRO_P99_MAX_RAD_S:

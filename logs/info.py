@@ -26,8 +26,8 @@ from fusion.gaps import gap_steps
 
 from . import schemas as S
 from .cdr import FAST_SCHEMAS, decode
-from .checks import (GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, guess_mag_unit, gyro_p99_rad_s, orbit_field_scale,
-                     mag_median_T, valid_rows)
+from .checks import (GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, earth_field_text, guess_mag_unit, gyro_p99_rad_s,
+                     mag_median_T, orbit_field_scale, valid_rows)
 from .mcap_scan import damage_warning
 from .mcap_walk import scan_mcap
 from .payloads import Payloads
@@ -82,8 +82,7 @@ def mag_units_warning(topic: str, median_T: Optional[float], orbit_tle_line2: Op
     top = math.hypot(MAG_EARTH_T[1] * hi_f, math.sqrt(3.0) * 0.5e-6)
     if MAG_EARTH_T[0] * lo_f <= median_T <= top:
         return None
-    earth = ("the geomagnetic 15-70 uT" if orbit_tle_line2 is None else
-             f"the geomagnetic {MAG_EARTH_T[0] * lo_f * 1e9:.3g}-{MAG_EARTH_T[1] * hi_f * 1e9:.3g} nT at the orbit's altitudes")
+    earth = "the " + earth_field_text(orbit_tle_line2)
     guess = guess_mag_unit(median_T / hi_f if median_T > top else median_T / lo_f)
     if guess:
         return f"topic {topic!r}: median |B| = {median_T:.6g} read as tesla is not {earth}; {guess}"

@@ -219,7 +219,7 @@ def read_log(path, *, imu_topic: Optional[str] = None, mag_topic: Optional[str] 
     if orbit is None and "orbit" in meta:
         orbit = orbit_from_metadata(scan.path, meta["orbit"])
         notes["orbit_source"] = "metadata"
-    check_units(scan.path, gyro_topic, omega, mag_topic_, b_body_T, orbit.tle_line2 if orbit else None)
+    check_units(scan.path, gyro_topic, omega, mag_topic_, b_body_T, orbit)
 
     site_ = site
     notes["site_source"] = "argument" if site is not None else None

@@ -213,8 +213,7 @@ class LogStream:
         else:
             mag_t, b = np.zeros(0, np.int64), np.zeros((0, 3))
         if not self._units_checked and len(gyro_t) and len(mag_t):
-            check_units(self.path, self.gyro_topic, omega, self.mag_topic, b,
-                        self.orbit.tle_line2 if self.orbit is not None else None)
+            check_units(self.path, self.gyro_topic, omega, self.mag_topic, b, self.orbit)
             self._units_checked = True
         part = LogPart(gyro_t, omega, accel, mag_t, b)
         att, ka = self._role(scan, S.TOPIC_TRUTH_ATTITUDE, S.QUATERNION_STAMPED, "truth_attitude") \

@@ -114,8 +114,7 @@ def check_imported(source: str, meas: Measurements) -> list[str]:
     strictly_increasing(source, "magnetometer", meas.mag_t_ns)
     if len(meas.gyro_t_ns) and int(meas.gyro_t_ns[0]) < 0:
         raise LogError(f"{source}: expected times after 1970 (ns since the Unix epoch), got {int(meas.gyro_t_ns[0])}")
-    check_units(source, "gyro", meas.omega_body_rad_s, "magnetometer", meas.b_body_T,
-                meas.orbit.tle_line2 if meas.orbit is not None else None)
+    check_units(source, "gyro", meas.omega_body_rad_s, "magnetometer", meas.b_body_T, meas.orbit)
     warnings = []
     if meas.accel_body_m_s2 is not None:
         a = meas.accel_body_m_s2[np.all(np.isfinite(meas.accel_body_m_s2), axis=1)]
