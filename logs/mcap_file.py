@@ -294,59 +294,53 @@ class McapFile:
         # while the next chunk's records are assembled: at most two chunks (~2 MiB each) are in memory
         pending: list = []
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-zstd") as pool:
-            self._chunk_loop(series, windows, carry, w, channel_ids, buffers, block_of_row, offset_of_row,
-                             size_of_row, chunk_indexes, pending, pool)
+            for k, (lo, hi) in enumerate(windows):
+                last = k == len(windows) - 1
+                parts = [(s.log_time_ns[a:b], np.full(b - a, j, dtype=np.int32), np.arange(a, b, dtype=np.int64))
+                         for j, (s, a, b) in enumerate(zip(series, lo, hi)) if b > a]
+                if parts:
+                    t_new = np.concatenate([p[0] for p in parts])
+                    order = np.argsort(t_new, kind="stable")
+                    t_win = np.concatenate([carry[0], t_new[order]])
+                    sid_win = np.concatenate([carry[1], np.concatenate([p[1] for p in parts])[order]])
+                    row_win = np.concatenate([carry[2], np.concatenate([p[2] for p in parts])[order]])
+                    del t_new, order, parts
+                else:
+                    t_win, sid_win, row_win = carry
+                if not len(t_win):
+                    continue
+                sizes = np.empty(len(t_win), dtype=np.int64)
+                for j in np.unique(sid_win).tolist():
+                    sel = sid_win == j
+                    s = series[j]
+                    sizes[sel] = (s.payloads.size if isinstance(s.payloads, EncodedTopic)
+                                  else size_of_row[j][row_win[sel]])
+                end_in_window = np.cumsum(w + sizes)      # the window starts where a chunk starts
+                m = len(t_win)
+                i0 = 0
+                while i0 < m:
+                    start0 = int(end_in_window[i0 - 1]) if i0 else 0
+                    i1 = int(np.searchsorted(end_in_window, start0 + CHUNK_SIZE_BYTES, side="right"))
+                    i1 = max(i1, i0 + 1)
+                    if i1 >= m and not last:               # the next window's messages may still fit: carry
+                        break
+                    built = self._chunk_records(series, t_win[i0:i1], sid_win[i0:i1], row_win[i0:i1], sizes[i0:i1],
+                                                channel_ids, buffers, block_of_row, offset_of_row)
+                    pending.append((built, pool.submit(_compress, built[0])))
+                    if len(pending) > 1:                   # the chunk before: compressed while this one was built
+                        chunk_indexes.append(self._emit_chunk(*pending.pop(0)))
+                    i0 = i1
+                carry = (t_win[i0:], sid_win[i0:], row_win[i0:])
+                # the window's chunk buffers (records, zstd output, record bytes: ~1 MiB each, some under the
+                # mmap threshold) given back to the system: left to malloc, ~45 MiB of an hour's freed buffers
+                # stayed resident after the write (measured 410 -> 365 MiB RSS after it, the start 348)
+                heap_trim()
             while pending:
                 chunk_indexes.append(self._emit_chunk(*pending.pop(0)))
         counts: dict = {}
         for s in series:
             counts[s.channel_id] = counts.get(s.channel_id, 0) + len(s.log_time_ns)
         return chunk_indexes, dict(sorted(counts.items())), t_lo, t_hi, n
-
-    def _chunk_loop(self, series, windows, carry, w, channel_ids, buffers, block_of_row, offset_of_row,
-                    size_of_row, chunk_indexes, pending, pool) -> None:
-        """The windows of ``_write_chunks``, cut into chunks: each chunk's records are built here and handed
-        to ``pool`` for compression; the chunk before is written once this one is handed over."""
-        for k, (lo, hi) in enumerate(windows):
-            last = k == len(windows) - 1
-            parts = [(s.log_time_ns[a:b], np.full(b - a, j, dtype=np.int32), np.arange(a, b, dtype=np.int64))
-                     for j, (s, a, b) in enumerate(zip(series, lo, hi)) if b > a]
-            if parts:
-                t_new = np.concatenate([p[0] for p in parts])
-                order = np.argsort(t_new, kind="stable")
-                t_win = np.concatenate([carry[0], t_new[order]])
-                sid_win = np.concatenate([carry[1], np.concatenate([p[1] for p in parts])[order]])
-                row_win = np.concatenate([carry[2], np.concatenate([p[2] for p in parts])[order]])
-                del t_new, order, parts
-            else:
-                t_win, sid_win, row_win = carry
-            if not len(t_win):
-                continue
-            sizes = np.empty(len(t_win), dtype=np.int64)
-            for j in np.unique(sid_win).tolist():
-                sel = sid_win == j
-                s = series[j]
-                sizes[sel] = s.payloads.size if isinstance(s.payloads, EncodedTopic) else size_of_row[j][row_win[sel]]
-            end_in_window = np.cumsum(w + sizes)      # the window starts where a chunk starts
-            m = len(t_win)
-            i0 = 0
-            while i0 < m:
-                start0 = int(end_in_window[i0 - 1]) if i0 else 0
-                i1 = int(np.searchsorted(end_in_window, start0 + CHUNK_SIZE_BYTES, side="right"))
-                i1 = max(i1, i0 + 1)
-                if i1 >= m and not last:               # the next window's messages may still fit: carry
-                    break
-                built = self._chunk_records(series, t_win[i0:i1], sid_win[i0:i1], row_win[i0:i1], sizes[i0:i1],
-                                            channel_ids, buffers, block_of_row, offset_of_row)
-                pending.append((built, pool.submit(_compress, built[0])))
-                if len(pending) > 1:                   # the chunk before: compressed while this one was built
-                    chunk_indexes.append(self._emit_chunk(*pending.pop(0)))
-                i0 = i1
-            carry = (t_win[i0:], sid_win[i0:], row_win[i0:])
-            # the window's chunk buffers (records, zstd output, record bytes: ~1 MiB each, some under the
-            # mmap threshold) given back to the system: left to malloc, ~45 MiB of an hour's freed buffers
-            # stayed resident after the write (measured 410 -> 365 MiB RSS after it, the start 348)
-            heap_trim()
 
     def _chunk_records(self, series, t_chunk, sid, row, size, channel_ids, buffers, block_of_row, offset_of_row):
         """One chunk of the messages (times, series, rows, payload sizes) in file order: (its records,
