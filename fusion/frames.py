@@ -144,6 +144,16 @@ def rotation_to_quat_wxyz(rot: Rotation) -> np.ndarray:
     return np.where(q[..., :1] < 0.0, -q, q)
 
 
+def quat_unit_wxyz(q: np.ndarray) -> np.ndarray:
+    """Quaternions (N, 4) scaled to unit norm."""
+    return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+
+
+def quat_conj_wxyz(q: np.ndarray) -> np.ndarray:
+    """Conjugates (N, 4): of a unit quaternion, its inverse."""
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
 def quat_log_wxyz(q: np.ndarray) -> np.ndarray:
     """Rotation vectors (N, 3) of unit quaternions: the shortest rotation (angle <= pi), as scipy's as_rotvec."""
     q = np.where(q[:, :1] < 0.0, -q, q)

@@ -12,7 +12,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from fusion.calibration_summary import calibration_rows, calibration_summary
-from fusion.frames import cone_angle_deg, quat_exp_wxyz, quat_log_wxyz, quat_multiply_wxyz, quat_wxyz_to_rotation  # noqa: F401
+from fusion.frames import (cone_angle_deg, quat_conj_wxyz, quat_exp_wxyz, quat_log_wxyz, quat_multiply_wxyz,
+                           quat_unit_wxyz, quat_wxyz_to_rotation)
 from fusion.types import Estimate, Measurements, Reference, Truth
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
 from fusion.units import fmt3 as _fmt3
@@ -69,26 +70,18 @@ def truth_bias_at(truth: Truth, t_ns: np.ndarray) -> np.ndarray | None:
 # with scipy to float64 round-off (tests/test_metrics.py). Hamilton product, scalar first (wxyz):
 # quat_mul(p, q) is the rotation R_p R_q, as scipy's Rotation p * q.
 
-def _unit(q: np.ndarray) -> np.ndarray:
-    return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
-
-
-def _conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
 def slerp_quat_wxyz(key_t_ns: np.ndarray, q_wxyz: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
     """The attitudes ``q_wxyz`` at ``key_t_ns`` (increasing) slerped to ``t_ns`` (clipped to the keys' span),
     as scipy's ``Slerp``: in the key interval [t_i, t_i+1) holding t (the first for t = t_0, the last for
     t = t_end), q_i Exp(alpha Log(q_i^-1 q_i+1)) with alpha the fraction of the interval."""
-    q_wxyz = _unit(np.asarray(q_wxyz, dtype=float))
+    q_wxyz = quat_unit_wxyz(np.asarray(q_wxyz, dtype=float))
     if len(key_t_ns) == 1:
         return np.repeat(q_wxyz, len(t_ns), axis=0)
     times = (np.asarray(key_t_ns) - key_t_ns[0]).astype(float)
     tq = (np.clip(t_ns, key_t_ns[0], key_t_ns[-1]) - key_t_ns[0]).astype(float)
     i = np.clip(np.searchsorted(times, tq) - 1, 0, len(times) - 2)
     alpha = (tq - times[i]) / (times[i + 1] - times[i])
-    rel = quat_log_wxyz(quat_multiply_wxyz(_conj(q_wxyz[i]), q_wxyz[i + 1]))
+    rel = quat_log_wxyz(quat_multiply_wxyz(quat_conj_wxyz(q_wxyz[i]), q_wxyz[i + 1]))
     return quat_multiply_wxyz(q_wxyz[i], quat_exp_wxyz(rel * alpha[:, None]))
 
 
@@ -101,8 +94,8 @@ def attitude_error_ref_rad(est: Estimate, truth: Truth) -> tuple[np.ndarray, np.
     for a in range(0, len(est.t_ns), BLOCK_ROWS):
         b = a + BLOCK_ROWS
         q_true = slerp_quat_wxyz(tt, truth.q_ref_body_wxyz, est.t_ns[a:b])
-        q_est = _unit(np.asarray(est.q_ref_body_wxyz[a:b], dtype=float))
-        err[a:b] = quat_log_wxyz(quat_multiply_wxyz(q_est, _conj(q_true)))
+        q_est = quat_unit_wxyz(np.asarray(est.q_ref_body_wxyz[a:b], dtype=float))
+        err[a:b] = quat_log_wxyz(quat_multiply_wxyz(q_est, quat_conj_wxyz(q_true)))
     return err, inside
 
 

@@ -1,10 +1,9 @@
 """``fusion simulate``: a simulated log with truth (``fusion.simulate``)."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from fusion.cli.options import orbit_of
+from fusion.cli.options import orbit_arg
 from fusion.errors import ConfigError
 
 
@@ -15,7 +14,7 @@ def cmd_simulate(args) -> int:
     out = Path(args.output)
     if not out.parent.exists():
         raise ConfigError(f"-o {out}: expected an existing output folder, got none at {out.parent}")
-    tle = orbit_of(args.tle) if args.tle else None
+    tle = orbit_arg(args)
     dg, dm = DEFAULT_PROFILES.get(args.scenario, ("mpu6050", "hmc5883l"))
     gp, mp = get_gyro_profile(args.gyro or dg), get_mag_profile(args.mag or dm)
     if args.noise:                 # --noise NOISE.yaml: the characterised numbers replace the profile's

@@ -26,8 +26,6 @@ from fusion.estimators.jit import maybe_njit
 from fusion.estimators.mekf_kernels import quat_multiply, so3_coefficients
 from fusion.types import Estimate, Measurements
 
-_CONJ = np.array([1.0, -1.0, -1.0, -1.0])     # a unit quaternion times this: its inverse
-
 SMOOTHERS = ("isam2", "fixed-lag", "batch")
 
 
@@ -118,15 +116,13 @@ def _blend_block(idx, gyro_t, omega, ep_t, ep_q, ep_b, P, Pb, q_f, e_f, q_b, e_b
     t = gyro_t[idx]
     ef = e_f[idx]
     # the blend in numpy quaternions (scipy's Rotation product costs ~1 us a row: 0.37 s of an hour's 0.73 s)
-    qf = q_f[idx]
-    qf = qf / np.sqrt(np.einsum("ij,ij->i", qf, qf))[:, None]
+    qf = frames.quat_unit_wxyz(q_f[idx])
     if q_b is not None:
         eb = e_b[idx]
         span = (ep_t[eb] - ep_t[ef]) * 1e-9
         a = np.where(span > 0, (t - ep_t[ef]) * 1e-9 / np.where(span > 0, span, 1.0), 0.0)
-        qb = q_b[idx]
-        qb = qb / np.sqrt(np.einsum("ij,ij->i", qb, qb))[:, None]
-        rel = frames.quat_log_wxyz(frames.quat_multiply_wxyz(qf * _CONJ, qb))        # Log(R_f^-1 R_b)
+        qb = frames.quat_unit_wxyz(q_b[idx])
+        rel = frames.quat_log_wxyz(frames.quat_multiply_wxyz(frames.quat_conj_wxyz(qf), qb))   # Log(R_f^-1 R_b)
         qf = frames.quat_multiply_wxyz(qf, frames.quat_exp_wxyz(a[:, None] * rel))  # R_f Exp(a Log(R_f^-1 R_b))
         cov = ((1 - a)[:, None, None] * P[ef] + a[:, None, None] * P[eb]
                + (a * (1 - a) * span * nd2)[:, None, None] * np.eye(3))
