@@ -171,7 +171,8 @@ def earth_field_text(orbit_tle_line2: Optional[str]) -> str:
     if orbit_tle_line2 is None:
         return "geomagnetic 15-70 uT"
     lo_f, hi_f = orbit_field_scale(orbit_tle_line2)
-    return f"geomagnetic {MAG_EARTH_T[0] * lo_f * 1e9:.3g}-{MAG_EARTH_T[1] * hi_f * 1e9:.3g} nT at the orbit's altitudes"
+    return (f"geomagnetic {MAG_EARTH_T[0] * lo_f * 1e9:.3g}-{MAG_EARTH_T[1] * hi_f * 1e9:.3g} nT "
+            f"at the orbit's altitudes")
 
 
 def check_units(path: str, gyro_topic: str, omega_body_rad_s: np.ndarray, mag_topic: str,

@@ -121,9 +121,9 @@ def scan_mcap(path, *, keep_all: bool = False, raw_chunks: bool = False, raw_exc
     ``raw_exclude_topics``, is kept as its record bytes (``scan.raw_chunks``, ``logs.mcap_scan.RawChunk``)
     instead of its messages; every other chunk as without it.
     ``eager`` ({topic: fields}, without ``keep_all``; a field given as (name, k) keeps its first k columns):
-    those topics' messages are decoded (``logs.cdr.decode``, only ``fields`` besides the stamps) after each chunk and their payloads dropped (``_decode_eager``), so a
-    one-hour 100 Hz Imu topic's ~120 MiB of payload bytes never exist at once; ``logs.topics.decode_topic``
-    joins the parts.
+    those topics' messages are decoded (``logs.cdr.decode``, only ``fields`` besides the stamps) after each
+    chunk and their payloads dropped (``_decode_eager``), so a one-hour 100 Hz Imu topic's ~120 MiB of payload
+    bytes never exist at once; ``logs.topics.decode_topic`` joins the parts.
     """
     name, fh = open_input(path)
     with fh:
@@ -151,8 +151,8 @@ def _decode_eager(scan: McapScan) -> None:
         fields = scan.eager.get(cd.channel.topic)
         if fields is None or cd.eager_off or not cd.payloads:
             continue
-        if cd.schema is None or cd.schema_name not in FAST_SCHEMAS or cd.channel.message_encoding != S.MESSAGE_ENCODING \
-                or cd.schema.encoding not in (S.SCHEMA_ENCODING, "ros2idl"):
+        if (cd.schema is None or cd.schema_name not in FAST_SCHEMAS or cd.channel.message_encoding != S.MESSAGE_ENCODING
+                or cd.schema.encoding not in (S.SCHEMA_ENCODING, "ros2idl")):
             cd.eager_off = True
             continue
         try:
