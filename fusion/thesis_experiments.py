@@ -60,7 +60,7 @@ import numpy as np
 if TYPE_CHECKING:   # scipy is imported where used: `fusion --help` registers the thesis command
     from scipy.spatial.transform import Rotation
 
-from fusion.defaults import THESIS_DEFAULT_SEED as DEFAULT_SEED, THESIS_QUICK_DRIFT_S as QUICK_DRIFT_S  # noqa: F401
+from fusion.defaults import THESIS_DEFAULT_SEED as DEFAULT_SEED, THESIS_QUICK_DRIFT_S as QUICK_DRIFT_S
 from fusion.errors import ConfigError, FusionError
 from fusion.thesis_bounds import (bias_bound_rad_s, bias_mean_bound_rad_s, gyro_only_expected_heading,
                                   heading_bound, p_efficient_bias, prob_record_std_at_most)

@@ -9,11 +9,10 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from fusion.defaults import LIVE_ESTIMATORS
 from fusion.errors import ConfigError
 from fusion.live.problem import StreamProblem
 from fusion.live.propagate import Propagator, SampleRows
-
-from fusion.defaults import LIVE_ESTIMATORS  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)

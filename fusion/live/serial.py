@@ -64,11 +64,11 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from fusion.defaults import DEFAULT_BAUD, DEFAULT_PERIOD_S
 from fusion.errors import ConfigError, LogError
 from fusion.live.line_clock import LineClock
 from fusion.live.recorder import Recorder
 from fusion.live.sources import Block, _with_reference
-from fusion.defaults import DEFAULT_BAUD, DEFAULT_PERIOD_S  # noqa: F401 (re-exported)
 
 BLOCK_S = 0.5                    # lines handed to the session per block
 HANDOVER_MARGIN_S = 0.005       # a block is handed over this long after its end (a line stamped just before)

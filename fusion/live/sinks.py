@@ -7,13 +7,13 @@ import time
 
 import numpy as np
 
+from fusion.defaults import DEFAULT_HOST, DEFAULT_PORT
 from fusion.errors import ConfigError
 from fusion.live.estimator import UNOBSERVABLE_SIGMA_DEG, Update
 from fusion.live.session import BEHIND_WARN_S
 from fusion.live.status import LiveStatus, _fmt
 from fusion.units import DEG_H_PER_RAD_S, NT_PER_T, RAD2DEG
 
-from fusion.defaults import DEFAULT_HOST, DEFAULT_PORT  # noqa: F401 (re-exported)
 PLAIN_EVERY_S = 10.0             # plain status line every 10 s of stream time ...
 PLAIN_MIN_WALL_S = 1.0           # ... but at most one a second of wall time
 TTY_REFRESH_S = 0.25             # rich dashboard refresh
