@@ -147,17 +147,18 @@ def saturation(omega_body_rad_s: np.ndarray) -> tuple[int, Optional[float]]:
 R_EARTH_DIPOLE_M = 6.3712e6           # the radius at which the geomagnetic 15-70 uT is quoted (IGRF's reference)
 
 
-def orbit_field_scale(tle_line2: Optional[str]) -> tuple[float, float]:
+def orbit_field_scale(orbit: Optional[Orbit]) -> tuple[float, float]:
     """(smallest, largest) factor by which the field at an orbit's apogee / perigee is weaker than at the
-    ground: the dipole's (R_E / r)^3, r from the TLE's mean motion (Kepler) and eccentricity. (1, 1) without
-    an orbit (or a TLE that does not parse: the sgp4 propagation reports that one)."""
-    if not tle_line2:
+    ground: the dipole's (R_E / r)^3, r from the TLE's mean motion (Kepler) and eccentricity as sgp4 reads
+    them. (1, 1) without an orbit (or a TLE that does not parse: the sgp4 propagation reports that one)."""
+    if orbit is None:
         return 1.0, 1.0
+    from sgp4.api import Satrec
     try:
-        ecc = float("0." + tle_line2[26:33].strip())
-        n_rad_s = float(tle_line2[52:63]) * 2.0 * math.pi / 86400.0
-    except ValueError:
+        sat = Satrec.twoline2rv(orbit.tle_line1, orbit.tle_line2)
+    except Exception:                     # sgp4 raises ValueError / IndexError on malformed lines
         return 1.0, 1.0
+    n_rad_s, ecc = sat.no_kozai / 60.0, sat.ecco       # rad/min -> rad/s
     if not (n_rad_s > 0 and 0.0 <= ecc < 1.0):
         return 1.0, 1.0
     from fusion.constants import MU_EARTH_M3_S2
@@ -166,11 +167,11 @@ def orbit_field_scale(tle_line2: Optional[str]) -> tuple[float, float]:
     return (R_EARTH_DIPOLE_M / r_a) ** 3, (R_EARTH_DIPOLE_M / r_p) ** 3
 
 
-def earth_field_text(orbit_tle_line2: Optional[str]) -> str:
+def earth_field_text(orbit: Optional[Orbit]) -> str:
     """'geomagnetic 15-70 uT', or its band at an orbit's altitudes (``orbit_field_scale``), for the units messages."""
-    if orbit_tle_line2 is None:
+    if orbit is None:
         return "geomagnetic 15-70 uT"
-    lo_f, hi_f = orbit_field_scale(orbit_tle_line2)
+    lo_f, hi_f = orbit_field_scale(orbit)
     return (f"geomagnetic {MAG_EARTH_T[0] * lo_f * 1e9:.3g}-{MAG_EARTH_T[1] * hi_f * 1e9:.3g} nT "
             f"at the orbit's altitudes")
 
@@ -181,14 +182,13 @@ def check_units(path: str, gyro_topic: str, omega_body_rad_s: np.ndarray, mag_to
     (``orbit``, the log's) the field's band shrinks with the dipole's (R_E / r)^3: at geostationary altitude
     the Earth's field is ~100 nT, not 15-70 uT."""
     median = mag_median_T(b_body_T)
-    tle2 = orbit.tle_line2 if orbit is not None else None
-    lo_f, hi_f = orbit_field_scale(tle2)
+    lo_f, hi_f = orbit_field_scale(orbit)
     gate = (MAG_GATE_T[0] * lo_f, MAG_GATE_T[1] * hi_f)
     if median is not None and not gate[0] <= median <= gate[1]:
         hint = guess_mag_unit(median / hi_f if median > gate[1] else median / lo_f) \
             or "unit not recognised (expected gauss, uT, mG or nT)"
         raise LogUnitsError(
-            f"{path}: topic {mag_topic!r}: expected magnetic field in tesla ({earth_field_text(tle2)}; "
+            f"{path}: topic {mag_topic!r}: expected magnetic field in tesla ({earth_field_text(orbit)}; "
             f"median |B| within [{gate[0]:g}, {gate[1]:g}] T), got median |B| = {median:.6g}; {hint}")
     p99 = gyro_p99_rad_s(omega_body_rad_s)
     if p99 is not None and p99 >= GYRO_P99_MAX_RAD_S:

@@ -23,6 +23,7 @@ import numpy as np
 
 from fusion.errors import LogError
 from fusion.gaps import gap_steps
+from fusion.types import Orbit
 
 from . import schemas as S
 from .cdr import FAST_SCHEMAS, decode
@@ -71,18 +72,18 @@ def _timing(stamp_ns: np.ndarray) -> dict:
     return out
 
 
-def mag_units_warning(topic: str, median_T: Optional[float], orbit_tle_line2: Optional[str] = None) -> Optional[str]:
+def mag_units_warning(topic: str, median_T: Optional[float], orbit: Optional[Orbit] = None) -> Optional[str]:
     """A warning when the median |B| read as tesla is not the Earth's field (in orbit: at the orbit's
     altitudes, ``checks.orbit_field_scale``), naming the likely unit; None when it is."""
     if median_T is None:
         return f"topic {topic!r}: no complete magnetometer sample (all NaN): units not checked"
-    lo_f, hi_f = orbit_field_scale(orbit_tle_line2)
+    lo_f, hi_f = orbit_field_scale(orbit)
     # a consumer magnetometer's noise (up to ~0.5 uT per axis) adds to |B| in quadrature: nothing on the ground,
     # but at geostationary altitude (~100-250 nT) it is most of the measured magnitude
     top = math.hypot(MAG_EARTH_T[1] * hi_f, math.sqrt(3.0) * 0.5e-6)
     if MAG_EARTH_T[0] * lo_f <= median_T <= top:
         return None
-    earth = "the " + earth_field_text(orbit_tle_line2)
+    earth = "the " + earth_field_text(orbit)
     guess = guess_mag_unit(median_T / hi_f if median_T > top else median_T / lo_f)
     if guess:
         return f"topic {topic!r}: median |B| = {median_T:.6g} read as tesla is not {earth}; {guess}"
@@ -184,7 +185,8 @@ def log_info(path) -> dict:
         units["mag_median_T"] = median
         units["mag_median_uT"] = median * 1e6 if median is not None else None
         meta = scan.metadata_dict().get("orbit") or {}
-        w = mag_units_warning(mag_topic, median, meta.get("tle_line2"))
+        orbit = Orbit(meta["tle_line1"], meta["tle_line2"]) if {"tle_line1", "tle_line2"} <= set(meta) else None
+        w = mag_units_warning(mag_topic, median, orbit)
         if w:
             warnings.append(w)
     gyro_topic = roles["gyro"]

@@ -1073,11 +1073,12 @@ GEO_TLE = ("1 99998U 26001A   26350.50000000  .00000000  00000-0  00000-0 0  999
 
 
 def test_units_gate_scales_with_the_orbit():
+    from fusion.types import Orbit
     from logs.checks import orbit_field_scale
     # the dipole falls as (R_E / r)^3: at 42,164 km (R_E 6,371 km) the field is 0.35 % of the ground's
-    lo, hi = orbit_field_scale(GEO_TLE[1])
+    lo, hi = orbit_field_scale(Orbit(*GEO_TLE))
     assert lo == pytest.approx((6371.2 / 42164.0) ** 3, rel=0.01) and hi == pytest.approx(lo, rel=0.001)
-    assert orbit_field_scale(None) == (1.0, 1.0) and orbit_field_scale("2 garbage") == (1.0, 1.0)
+    assert orbit_field_scale(None) == (1.0, 1.0) and orbit_field_scale(Orbit("1 garbage", "2 garbage")) == (1.0, 1.0)
 
 
 def test_a_geostationary_log_is_read_and_its_unit_errors_still_caught(tmp_path):
