@@ -48,8 +48,8 @@ class GyroZMissing(LogError):
 @dataclass(frozen=True)
 class ParsedLine:
     kind: str                                   # OK | BLANK | HEADER | MALFORMED
-    omega_body_rad_s: Optional[np.ndarray] = None
-    b_body_T: Optional[np.ndarray] = None
+    omega_body_rad_s: Optional[tuple] = None       # (x, y, z) rad/s, plain floats
+    b_body_T: Optional[tuple] = None               # (x, y, z) T
     gyro_z_filled: bool = False                 # the z rate was the firmware's 'f', replaced by the fill
 
 
@@ -86,9 +86,13 @@ class ThesisLines:
                     "pass --gyro-z-fill 0 (assumes no rotation about z: the attitude about body z is then held by "
                     "the magnetometer alone)")
             gz, filled = self.gyro_z_fill_deg_s, True
-        omega = np.radians(np.array([gx, gy, gz]))
-        b = np.array([mx, my, mz]) * self._mag_scale_T
-        if not (np.all(np.isfinite(omega)) and np.all(np.isfinite(b))):
+        # plain floats, no numpy per line: a board's line is parsed by the reader thread between two reads,
+        # on the path of its latency (the session makes the arrays once per block); math.radians multiplies
+        # by the same pi / 180 as np.radians
+        s = self._mag_scale_T
+        omega = (math.radians(gx), math.radians(gy), math.radians(gz))
+        b = (mx * s, my * s, mz * s)
+        if not all(map(math.isfinite, omega + b)):
             return ParsedLine(MALFORMED)
         return ParsedLine(OK, omega, b, filled)
 
@@ -152,10 +156,9 @@ class CsvLines:
             vals = [float(fields[self.columns[c][0]]) * self.columns[c][1] for c in CSV_GYRO + CSV_MAG]
         except (ValueError, IndexError):
             return ParsedLine(MALFORMED)
-        a = np.array(vals)
-        if not np.all(np.isfinite(a)) or len(fields) != self._width():
+        if not all(map(math.isfinite, vals)) or len(fields) != self._width():
             return ParsedLine(MALFORMED)
-        return ParsedLine(OK, a[:3], a[3:])
+        return ParsedLine(OK, tuple(vals[:3]), tuple(vals[3:]))
 
     def _width(self) -> int:
         return len(self.header.split(","))

@@ -95,6 +95,7 @@ class GraphBuilder:
         self.calib_hat = np.zeros(gc.CALIB_DIM)
         self.calib_cov = None        # C's newest marginal covariance (incremental solvers), for the innovation gate
         self._window = None          # (key, window_specific_force) of the interval being built
+        self.last_to_end = None      # (j, sample, DeltaR(t_sample -> t_j)) of the newest magnetometer sample built
         if config.gyro_calibration:          # compile the calibration kernels now, not in the first update
             gc.preintegrate(np.zeros((2, 3)), np.full(2, 0.01), np.zeros(3), config.gyro_noise_density_rad_s_sqrt_hz)
             if config.gyro_time_offset:
@@ -315,6 +316,7 @@ class GraphBuilder:
         if s1 <= s0:
             return
         carried = None          # the time-offset factor's linearisation (factors/mag_time_offset.py)
+        self.last_to_end = None
         if j == 0:   # only samples exactly at t_0
             moved = p.b_body_T[s0:s1]
             to_end = np.repeat(np.eye(3)[None], s1 - s0, axis=0)
@@ -337,6 +339,8 @@ class GraphBuilder:
                 to_end = np.einsum("ji,njk->nik", dR[-1], dR[:-1])        # dR_full^T dR_partial
                 moved = np.einsum("nij,nj->ni", to_end, p.b_body_T[s0:s1])
             dts = (t_end - p.mag_t_ns[s0:s1]) * 1e-9
+        if to_end is not None:      # keyframe j's newest sample carried to t_j, before any gate (live residual)
+            self.last_to_end = (j, s1 - 1, to_end[-1])
         b_ref = p.b_ref_T[s0:s1]
         sig = magnetometer.effective_sigma_T(cfg.mag_sigma_T, b_ref, cfg.gyro_noise_density_rad_s_sqrt_hz, dts)
         if cfg.mag_dip_gate_deg > 0 and j > 0:

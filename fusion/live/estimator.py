@@ -332,9 +332,6 @@ class LiveEstimator:
         return self._collect(k + 1, t_start)
 
     def _collect(self, j: int, t_start: float) -> Update:
-        from scipy.spatial.transform import Rotation
-
-        from fusion import frames
         L = self.loop
         R, b, P, Pb, solver_s = L.filt_R[-1], L.filt_b[-1], L.filt_P[-1], L.filt_Pb[-1], L.latency_s[-1]
         P = P + self._ref_cov              # the local field's heading / dip reference errors, as fusion run's
@@ -343,7 +340,9 @@ class LiveEstimator:
         latency_s = time.perf_counter() - t_start
         # bookkeeping below is outside the measured latency
         p = self.prob
-        q = frames.rotation_to_quat_wxyz(Rotation.from_matrix(np.asarray(R)[None]))[0]
+        q = L.R_cur.toQuaternion().coeffs()[[3, 0, 1, 2]]       # Eigen's x, y, z, w -> w, x, y, z
+        if q[0] < 0.0:                      # the canonical sign (frames.rotation_to_quat_wxyz's)
+            q = -q
         omega = p.omega[p.kf_gyro_idx[j]] - b
         s0, s1 = int(p.mag_slices[j]), int(p.mag_slices[j + 1])
         mag = self._mag_prediction(j, s1 - 1, np.asarray(R), b) if s1 > s0 else (None, None, None)
@@ -362,7 +361,9 @@ class LiveEstimator:
     def _mag_prediction(self, j: int, m: int, R_ref_body: np.ndarray, bias: np.ndarray):
         """Measured and predicted body field at magnetometer sample m (attached to keyframe j):
         b_pred(t_m) = DeltaR(t_m -> t_j) R_ref_body(t_j)^T b_ref(t_m), the gyro's partial rotation as
-        in GraphBuilder.add_mag_factors (to_end maps body(t_m) vectors into body(t_j))."""
+        in GraphBuilder.add_mag_factors (to_end maps body(t_m) vectors into body(t_j)): the builder's own,
+        about the bias the interval was built with, when it carried that sample (it did, unless the time
+        offset state is on); else carried here about ``bias``."""
         from fusion.estimators import rotations
         p = self.prob
         t_m, t_j = int(p.mag_t_ns[m]), int(p.kf_t_ns[j])
@@ -370,6 +371,9 @@ class LiveEstimator:
         b_pred_kf = R_ref_body.T @ p.b_ref_T[m]
         if j == 0 or t_m >= t_j:
             return t_m, b_meas, b_pred_kf
+        built = self.loop.builder.last_to_end
+        if built is not None and built[0] == j and built[1] == m:
+            return t_m, b_meas, built[2].T @ b_pred_kf
         i0, i1 = int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j])
         a = max(i0, i0 + int(np.searchsorted(p.gyro_t_ns[i0:i1], t_m, side="right")) - 1)
         dR = rotations.partial_rotations(p.omega[a:i1], p.gyro_t_ns[a:i1], t_j, np.array([t_m, t_j], dtype=np.int64), bias)
