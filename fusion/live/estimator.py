@@ -153,13 +153,18 @@ class LiveEstimator:
                 return None
             self._gyro_period_ns = float(np.median(np.diff(both[:1000])))
         thr_ns = gyro_gap_threshold_s(self.config, self._gyro_period_ns * 1e-9) * 1e9
-        prev = np.concatenate([[self._last_gyro_raw_ns], g[:-1]]) if self._last_gyro_raw_ns is not None else None
-        if prev is None:
+        if self._last_gyro_raw_ns is None:
             steps = np.diff(g)
             idx = np.nonzero(steps > thr_ns)[0]
             return int(idx[0]) + 1 if len(idx) else None
-        idx = np.nonzero((g - prev) > thr_ns)[0]
-        return int(idx[0]) if len(idx) else None
+        if int(g[0]) - self._last_gyro_raw_ns > thr_ns:          # a gap before the delivery
+            return 0
+        if len(g) < 2:
+            return None
+        steps = g[1:] - g[:-1]
+        if steps.max() <= thr_ns:                               # no gap (every delivery but a gap's)
+            return None
+        return int(np.argmax(steps > thr_ns)) + 1
 
     def _restart(self) -> None:
         """A new segment after a gyro gap: new StreamProblem and alignment, the bias carried over."""

@@ -129,13 +129,18 @@ class StreamProblem:
             return
         t_raw_ns = np.asarray(t_raw_ns, dtype=np.int64)
         omega_body_rad_s = np.asarray(omega_body_rad_s)
-        finite = np.all(np.isfinite(omega_body_rad_s), axis=1)     # NaN rows: dropped, the previous held
-        self.counts["gyro_nan_dropped"] += int((~finite).sum())
-        keep = np.zeros(len(t_raw_ns), dtype=bool)
-        keep[finite] = _increasing_mask(t_raw_ns[finite], self._last_gyro_raw)
-        self.counts["gyro_out_of_order"] += int((finite & ~keep).sum())
-        if not keep.any():
-            return
+        last = self._last_gyro_raw
+        if np.isfinite(omega_body_rad_s).all() and (last is None or t_raw_ns[0] > last) \
+                and (len(t_raw_ns) < 2 or np.diff(t_raw_ns).min() > 0):
+            keep = slice(None)          # finite and increasing (every delivery of a sane stream): all rows, no masks
+        else:
+            finite = np.all(np.isfinite(omega_body_rad_s), axis=1)     # NaN rows: dropped, the previous held
+            self.counts["gyro_nan_dropped"] += int((~finite).sum())
+            keep = np.zeros(len(t_raw_ns), dtype=bool)
+            keep[finite] = _increasing_mask(t_raw_ns[finite], self._last_gyro_raw)
+            self.counts["gyro_out_of_order"] += int((finite & ~keep).sum())
+            if not keep.any():
+                return
         t = t_raw_ns[keep]
         self._last_gyro_raw = int(t[-1])
         first = self.gyro_t_ns.end == 0

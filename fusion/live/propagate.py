@@ -65,9 +65,9 @@ class Propagator:
     @staticmethod
     def warm_up() -> None:
         """Compile (or load from numba's disk cache) the kernel now, not at the first sample."""
-        from fusion.live.propagate_kernel import carry as _carry
-        _carry(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros((1, 3)), np.array([0, 1], dtype=np.int64), np.zeros(3),
-               np.empty((1, 4)))
+        from fusion.live.propagate_kernel import carry_rows
+        carry_rows(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros((2, 3)), np.array([0, 1], dtype=np.int64), np.zeros(3), 0,
+                   np.eye(3), 1.0, 1.0, np.empty((1, 4)), np.empty((1, 3, 3)), np.empty((1, 3)))
 
     @property
     def next_index(self) -> int:
@@ -79,15 +79,12 @@ class Propagator:
             return None
         i0 = self._i
         t = np.ascontiguousarray(prob.gyro_t_ns[i0:i_end])
-        w = np.ascontiguousarray(prob.omega[i0:i_end - 1])
+        w = np.ascontiguousarray(prob.omega[i0:i_end])
         n = i_end - 1 - i0
-        q_out = np.empty((n, 4))
-        from fusion.live.propagate_kernel import carry as _carry
-        _carry(self.q, w, t, self.bias, q_out)
+        q_out, cov, omega = np.empty((n, 4)), np.empty((n, 3, 3)), np.empty((n, 3))
+        from fusion.live.propagate_kernel import carry_rows
+        carry_rows(self.q, w, t, self.bias, self.kf_t_ns, self.P, self.nd2, self.sb2, q_out, cov, omega)
         t_new = t[1:]
-        dt = (t_new - self.kf_t_ns) * 1e-9
-        cov = self.P[None] + (dt * self.nd2 + dt ** 2 * self.sb2)[:, None, None] * np.eye(3)
-        omega = np.asarray(prob.omega[i0 + 1:i_end]) - self.bias
         at_kf = np.zeros(n, dtype=bool)
         if keyframe_idx is not None and i0 < keyframe_idx < i_end:
             at_kf[keyframe_idx - i0 - 1] = True

@@ -14,7 +14,7 @@ from fusion.live.estimator import LiveEstimator, Update
 from fusion.live.recorder import Recorder
 from fusion.live.serial import open_serial_source
 from fusion.live.propagate import SampleRows
-from fusion.live.sources import (_END, NOT_YET, Block, OrbitStream, StreamReplay, _Prefetch, _TruthWindow,
+from fusion.live.sources import (_END, NOT_YET, Block, OrbitStream, StreamReplay, _Inline, _Prefetch, _TruthWindow,
                                  _with_reference, open_stream)
 from fusion.live.status import LatencyHistogram, LiveOptions, LiveStatus, LiveSummary
 from fusion.units import DEG_H_PER_RAD_S, RAD2DEG
@@ -230,6 +230,8 @@ class LiveSession:
             if g1 == len(blk.gyro_t_ns) and m1 == len(blk.mag_t_ns) and target_ns >= blk.t_end_ns - 1:
                 if not self._load_next_block(timeout=0.0):
                     return False
+                if self.options.speed is None:      # the next block's rows are handed over from now on
+                    now = time.perf_counter()
                 continue
             return True
         return True
@@ -251,8 +253,7 @@ class LiveSession:
         if self._catching_up:               # their data waited for the alignment: counted apart
             self.catch_up_samples += len(rows)
         else:
-            for t in rows.data_t_ns.tolist():
-                self.sample_latency.add(max(now - self.arrival_s(t, now), 0.0))
+            self.sample_latency.add_many([max(now - self.arrival_s(t, now), 0.0) for t in rows.data_t_ns.tolist()])
 
     # -- updates ---------------------------------------------------------------------------------
     def _handle(self, updates) -> Iterator[Update]:
@@ -394,7 +395,9 @@ class LiveSession:
         if hasattr(self.source, "next_block"):     # a board: polled from this thread, no prefetch hop
             self._pf = _Polled(self.source)
         else:
-            self._pf = _Prefetch(_with_reference(self.source.blocks(), self.source.position, self.config))
+            blocks = _with_reference(self.source.blocks(), self.source.position, self.config)
+            # --speed max never idles: blocks made between deliveries, not in a thread beside the updates
+            self._pf = _Inline(blocks) if opt.speed is None else _Prefetch(blocks)
         reason = None
         try:
             self._load_next_block()
@@ -426,6 +429,9 @@ class LiveSession:
                         yield upd
                     if n_updates == 0 or opt.speed is None:     # the backlog after the alignment is gone
                         self._catching_up = False
+                    fill = getattr(self._pf, "fill", None)     # _Inline: the next block, between deliveries
+                    if fill is not None:
+                        fill()
                     now = time.perf_counter()
                     self._tick(now)
                     if self._exhausted:

@@ -307,6 +307,42 @@ class _Prefetch:
         self._thread.join(timeout=10.0)
 
 
+class _Inline:
+    """A block generator run in the session's own thread, one block ahead: ``fill`` makes the next block
+    between two deliveries, ``get`` hands it over (or makes it then, if none is ready). ``_Prefetch``'s
+    interface, for ``--speed max``: there the session never idles, so a prefetch thread's block (a minute of
+    stream decoded, its reference field evaluated) would run beside the updates and take the interpreter
+    lock from them (measured on a 600 s orbit: the keyframe solution's p99 5.8-8.9 ms with the thread, 2.9
+    ms with the blocks made beforehand). A paced stream idles between messages: it keeps the thread."""
+
+    _EMPTY = object()
+
+    def __init__(self, blocks: Iterator[Block]):
+        self._blocks = blocks
+        self._next = self._EMPTY
+
+    def _make(self):
+        try:
+            return next(self._blocks)
+        except StopIteration:
+            return _END
+
+    def fill(self) -> None:
+        """Make the next block now, if it is not made yet (the session calls it after a delivery's updates)."""
+        if self._next is self._EMPTY:
+            self._next = self._make()
+
+    def get(self, give_up, timeout: Optional[float] = None) -> object:
+        """The next block, None at the end (``give_up`` and ``timeout``: never waited on, the block is made)."""
+        item, self._next = (self._make() if self._next is self._EMPTY else self._next), self._EMPTY
+        return None if item is _END else item
+
+    def close(self) -> None:
+        close = getattr(self._blocks, "close", None)
+        if close is not None:
+            close()
+
+
 class _TruthWindow:
     """Truth of the last two blocks, interpolated at keyframe times (slerp; linear for the bias)."""
 

@@ -34,6 +34,17 @@ class LatencyHistogram:
         self.max_s = max(self.max_s, x_s)
         self.recent.append(x_s)
 
+    def add_many(self, x_s) -> None:
+        """``add`` for each value of ``x_s`` (one bin search for all: a delivery's per-sample latencies)."""
+        x = np.asarray(x_s, dtype=float).ravel()
+        if not len(x):
+            return
+        np.add.at(self.counts, np.searchsorted(self.EDGES_S, x), 1)
+        self.n += len(x)
+        self.sum_s += float(x.sum())
+        self.max_s = max(self.max_s, float(x.max()))
+        self.recent.extend(x.tolist())
+
     def percentile_s(self, p: float) -> float:
         if self.n == 0:
             return float("nan")
