@@ -133,8 +133,8 @@ class LiveEstimator:
     def _add_now(self, gyro_t_ns, omega_body_rad_s, accel_body_m_s2, mag_t_ns, b_body_T, b_ref_T,
                  on_gyro=None) -> None:
         if len(gyro_t_ns):
-            self._last_gyro_raw_ns = int(np.max(gyro_t_ns)) if self._last_gyro_raw_ns is None \
-                else max(self._last_gyro_raw_ns, int(np.max(gyro_t_ns)))
+            newest = int(np.asarray(gyro_t_ns).max())
+            self._last_gyro_raw_ns = newest if self._last_gyro_raw_ns is None else max(self._last_gyro_raw_ns, newest)
         self.prob.add_gyro(gyro_t_ns, omega_body_rad_s, accel_body_m_s2)
         if on_gyro is not None and len(gyro_t_ns):
             on_gyro()

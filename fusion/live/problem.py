@@ -131,7 +131,7 @@ class StreamProblem:
         omega_body_rad_s = np.asarray(omega_body_rad_s)
         last = self._last_gyro_raw
         if np.isfinite(omega_body_rad_s).all() and (last is None or t_raw_ns[0] > last) \
-                and (len(t_raw_ns) < 2 or np.diff(t_raw_ns).min() > 0):
+                and (len(t_raw_ns) < 2 or (t_raw_ns[1:] - t_raw_ns[:-1]).min() > 0):
             keep = slice(None)          # finite and increasing (every delivery of a sane stream): all rows, no masks
         else:
             finite = np.all(np.isfinite(omega_body_rad_s), axis=1)     # NaN rows: dropped, the previous held
