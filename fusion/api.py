@@ -82,7 +82,9 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
     with timing.phase("metrics"):
         s = summary(est, meas, config)
     s["model"] = setup.model_json()
-    s["diagnostics"]["warnings"] = list(setup.warnings) + list(s["diagnostics"].get("warnings") or [])
+    # once each: the setup and build_problem can reach the same finding (e.g. the dip against gravity checked
+    # against IGRF and against a local field that kept IGRF's dip)
+    s["diagnostics"]["warnings"] = list(dict.fromkeys(list(setup.warnings) + list(s["diagnostics"].get("warnings") or [])))
     mekf = None
     if estimator == "isam2" and check:
         # the design card's check: the iSAM2 estimate against a Kalman filter (the MEKF) on the same log
