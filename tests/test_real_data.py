@@ -326,6 +326,9 @@ def test_ros2_ardrone_says_the_magnitude_is_not_a_field(tmp_path, capsys):
           "--estimator", "mekf", "--json", str(summary)], capsys)
     warnings = json.loads(summary.read_text())["diagnostics"]["warnings"]
     assert any("magnitude is constant" in w and "not a field" in w for w in warnings), warnings
+    # the dip against gravity (1.7 deg here) is found by the setup and by build_problem: listed once
+    assert any("dip measured against gravity" in w for w in warnings)
+    assert len(warnings) == len(set(warnings)), warnings
 
 
 def _has_import_command() -> bool:
