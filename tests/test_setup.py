@@ -38,8 +38,9 @@ def _moving_noise(rate_hz: float, nd: float, duration_s: float, rng, tau_lp_s: f
 @pytest.mark.parametrize("tau_lp_s", [0.0, 0.03])
 def test_gyro_density_in_motion_with_and_without_a_low_pass(tau_lp_s):
     # 300 s at 200 Hz, two thirds of it swinging at 3 rad/s. The pooled quiet blocks (~100) give the
-    # density to a few % (1/sqrt(100 blocks x 24 dof) ~ 2 %); the pool's cut at 2x the lower quartile
-    # trims the top of the noise-only scatter, up to ~10 % low: tolerance 15 %. With a 30 ms low-pass
+    # density to a few % (1/sqrt(100 blocks x 24 dof) ~ 2 %); the pool's cut at 2x the lower quartile is
+    # corrected for (noise_id.quiet_consistency); the motion raises the quartile, so the correction can
+    # over-shoot by up to its 5.6 %: tolerance 15 %. With a 30 ms low-pass
     # (the MPU6050's DLPF is ~45 ms) the per-sample std is 3.9x too low, the Hadamard density is not.
     rng = np.random.default_rng(SEED)
     nd = math.radians(0.007)                          # phone-grade, deg/s/sqrt(Hz)
@@ -50,6 +51,28 @@ def test_gyro_density_in_motion_with_and_without_a_low_pass(tau_lp_s):
     if tau_lp_s:
         per_sample = noise_id.white_noise(t_ns, w, correlated=False).value * math.sqrt(1 / 200.0)
         assert per_sample < 0.5 * nd                   # what a per-sample std would have claimed
+
+
+def test_noise_estimates_are_unbiased_on_white_noise():
+    # Pure white noise, long enough that the estimators' own scatter is ~0.3 % (a gyro: 3000 s at 100 Hz,
+    # ~3700 blocks; a magnetometer: 2000 s at 10 Hz, its 8-sample windows): within 1.5 %. The quiet pool
+    # alone (without its consistency factor) reads 5.6 % low for the gyro density and 4.4 % low for the
+    # magnetometer (measured; a Basilisk log's gyro came out at 0.0094 for 0.0100 deg/s/sqrt(Hz)).
+    rng = np.random.default_rng(SEED)
+    nd = math.radians(0.01)
+    n = 300_000
+    t_ns = (np.arange(n) * 1e7).astype(np.int64)
+    w = rng.normal(0.0, nd / math.sqrt(0.01), size=(n, 3)) + [0.003, -0.002, 0.001]
+    g = noise_id.white_noise(t_ns, w, correlated=True)
+    assert abs(g.value / nd - 1.0) < 0.015, (g, nd)
+    m = 20_000
+    b = rng.normal(0.0, 120e-9, size=(m, 3)) + [20e-6, -5e-6, 40e-6]
+    mag = noise_id.white_noise((np.arange(m) * 1e8).astype(np.int64), b, correlated=False)
+    assert abs(mag.value / 120e-9 - 1.0) < 0.015, mag
+    # the factors themselves: below one (the pool's truncated mean), deterministic (a fixed draw)
+    assert 0.85 < noise_id.quiet_consistency("hadamard") < 0.93
+    assert 0.88 < noise_id.quiet_consistency("windows", 8) < 0.95
+    assert noise_id.quiet_consistency("windows", 8) == noise_id.quiet_consistency.__wrapped__("windows", 8)
 
 
 def test_magnetometer_white_noise_and_model_error():

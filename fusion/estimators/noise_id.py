@@ -9,7 +9,9 @@ times too low for a filtered gyro). It is read off the Hadamard variance: with m
 consecutive runs of tau, (m_k+2 - 2 m_k+1 + m_k)^2 / 6 = nd^2 / tau for noise that is white at tau; the
 second difference cancels the bias and any steady angular acceleration. Over the log the quietest blocks
 (8 triples) are pooled: those below twice the lower quartile (a noise-only block scatters by ~35 %, so the
-cut keeps the noise-only blocks and drops the moving ones). nd(tau) is computed for tau from one sample
+cut keeps the noise-only blocks and drops the moving ones); the cut also drops a noise-only pool's noisiest
+~13 %, so the pool's mean is divided by its value on white noise (``quiet_consistency``, computed once on a
+fixed draw: 0.896 for these blocks). nd(tau) is computed for tau from one sample
 to 0.25 s: a low-pass makes it rise at short tau up to the true density (measured: the MPU6050 model's
 DLPF plateaus from ~0.2 s), motion makes it rise at long tau (a walking person: from the first samples
 on), white noise is flat. The estimate is the flattest stretch of that curve (the mean of its two ends)
@@ -43,6 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -90,6 +93,36 @@ def _quiet_pool(var: np.ndarray) -> np.ndarray:
     return var <= QUIET_FACTOR * q if q > 0 else np.zeros(len(var), bool)
 
 
+CONSISTENCY_SEED = 16          # the fixed white-noise draw of ``quiet_consistency`` (deterministic estimates)
+CONSISTENCY_VALUES = 600_000   # its size: the factor to ~0.3 %
+
+
+@lru_cache(maxsize=None)
+def quiet_consistency(statistic: str, n_win: int = 0) -> float:
+    """The quiet pool's mean over the true variance, for white Gaussian noise: a consistency factor (as 1.4826
+    is the MAD's) that the estimates are divided by. The pool drops a noise-only log's noisiest windows too
+    (the cut is QUIET_FACTOR x the lower quartile of a skewed chi-square-like spread), so its mean is low:
+    measured on white noise, by 11 % in variance for the Hadamard blocks (the gyro density 5.6 % low: 0.0094
+    for a Basilisk gyro of 0.0100 deg/s/sqrt(Hz)) and 9 % for 8-sample magnetometer windows, < 0.5 % from 25
+    samples on. A log with motion in more than a quarter of its windows raises the cut, keeps more of the
+    noise-only ones, and is then over-corrected by at most that much: the safe side.
+    ``statistic``: "hadamard" (HADAMARD_BLOCK overlapping triples of white means, the same for every tau) or
+    "windows" (``_window_stats`` of ``n_win`` first differences)."""
+    rng = np.random.default_rng(CONSISTENCY_SEED)
+    if statistic == "hadamard":
+        x = rng.standard_normal((CONSISTENCY_VALUES // 3, 3))
+        h = x[2:] - 2.0 * x[1:-1] + x[:-2]
+        val = np.mean(h**2, axis=1) / 6.0                      # unit variance, tau = 1: E[val] = 1
+        nb = len(val) // HADAMARD_BLOCK
+        pool = val[:nb * HADAMARD_BLOCK].reshape(nb, -1).mean(axis=1)
+        return float(np.mean(pool[_quiet_pool(pool)]))
+    if statistic == "windows":
+        k = max(500, CONSISTENCY_VALUES // (3 * int(n_win)))
+        var = _window_stats(rng.standard_normal((int(n_win) * k + 1, 3)), int(n_win))
+        return float(0.5 * np.mean(var[_quiet_pool(var)]))     # a first difference's variance is twice
+    raise ValueError(f"quiet_consistency: expected 'hadamard' or 'windows', got {statistic!r}")
+
+
 def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEstimate | None:
     """Per-sample white noise (``correlated=False``: first differences of the quietest 0.5 s windows) or the
     long-run noise density (``correlated=True``, units of x times sqrt(s)) of a 3-axis series. None when the
@@ -113,13 +146,15 @@ def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEs
         quiet = _quiet_pool(var)
         if not quiet.any():
             return None
-        per = np.sqrt(0.5 * var[quiet])
+        kappa = quiet_consistency("windows", n_win)
+        per = np.sqrt(0.5 * var[quiet] / kappa)
         n = int(quiet.sum())
-        return NoiseEstimate(math.sqrt(0.5 * float(np.mean(var[quiet]))), float(np.std(per) / math.sqrt(n)),
+        return NoiseEstimate(math.sqrt(0.5 * float(np.mean(var[quiet])) / kappa), float(np.std(per) / math.sqrt(n)),
                              "first differences of the quietest 0.5 s windows", n)
     ok = np.all(np.isfinite(x), axis=1)
     x = x[ok]
     curve = []
+    kappa = quiet_consistency("hadamard")
     for m in HADAMARD_SAMPLES:
         if m * dt_s > HADAMARD_TAU_S or len(x) // m < 3 * HADAMARD_BLOCK:
             break
@@ -132,7 +167,7 @@ def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEs
         quiet = _quiet_pool(blocks)
         if not quiet.any():
             break
-        curve.append((m, math.sqrt(float(np.mean(blocks[quiet]))), np.sqrt(blocks[quiet])))
+        curve.append((m, math.sqrt(float(np.mean(blocks[quiet])) / kappa), np.sqrt(blocks[quiet] / kappa)))
     if not curve:
         return None
     if len(curve) == 1:
