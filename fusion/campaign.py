@@ -57,7 +57,7 @@ def graph_marginals_at_truth(meas, config) -> dict:
     from fusion.estimators.alignment import align
     from fusion.estimators.graph import GraphBuilder, cov_body_to_ref, initial_values, prior_graph
     from fusion.estimators.problem import build_problem
-    from fusion.estimators.batch import run_with_big_stack
+    from fusion.estimators.big_stack import run_with_big_stack
     from fusion.metrics import truth_attitude_at, truth_bias_at
     prob = build_problem(meas, config)
     builder = GraphBuilder(prob, config)

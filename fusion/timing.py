@@ -11,7 +11,8 @@ lazily inside a phase (ppigrf inside ``field``) are charged to that phase.
 Off (the default), ``phase`` is a no-op and nothing is kept. Only the main thread's phases count (one
 stack, one command per process): work in other threads (the live replay's prefetch, a Dask worker's
 tasks) is charged to the main thread's phase that waits for it; the batch solve's thread measures its
-own times and the caller adds them.
+own times and the caller adds them; isam2's thread, which the main thread only waits for, counts in its
+place (``as_main``).
 Written here rather than with cProfile: cProfile's per-call overhead doubles the run and names
 functions, not the pipeline's phases.
 """
@@ -26,6 +27,7 @@ from contextlib import contextmanager
 ENV_VAR = "FUSION_PROFILE"
 
 _enabled = os.environ.get(ENV_VAR, "") not in ("", "0")
+_owner: threading.Thread | None = None   # the thread whose phases count: the main thread, or ``as_main``'s
 _totals: dict[str, float] = {}
 _stack: list[list] = []          # [name, start_s, child_s]
 _t_origin = time.perf_counter()
@@ -49,10 +51,27 @@ def reset(origin_s: float | None = None) -> None:
     _t_origin = time.perf_counter() if origin_s is None else origin_s
 
 
+def _counted() -> bool:
+    return threading.current_thread() is (_owner or threading.main_thread())
+
+
+@contextmanager
+def as_main():
+    """The calling thread's phases count instead of the main thread's while the block runs: a solver run on
+    its own thread (fusion/estimators/big_stack.py) while the main thread only waits for it. Its phases nest
+    in the main thread's open one, as if run there."""
+    global _owner
+    before, _owner = _owner, threading.current_thread()
+    try:
+        yield
+    finally:
+        _owner = before
+
+
 @contextmanager
 def phase(name: str):
     """Time the block as ``name`` (exclusive of the phases nested inside it)."""
-    if not _enabled or threading.current_thread() is not threading.main_thread():
+    if not _enabled or not _counted():
         yield
         return
     frame = [name, time.perf_counter(), 0.0]
@@ -69,7 +88,7 @@ def phase(name: str):
 
 def add(name: str, seconds: float) -> None:
     """Charge ``seconds`` measured by the caller to ``name`` (and take them out of the enclosing phase)."""
-    if not _enabled or threading.current_thread() is not threading.main_thread():
+    if not _enabled or not _counted():
         return
     _totals[name] = _totals.get(name, 0.0) + seconds
     if _stack:

@@ -45,7 +45,7 @@ def test_max_speed_makes_its_blocks_between_deliveries_not_in_a_thread():
     # --speed max never idles: a prefetch thread would take the interpreter lock from the updates (measured:
     # the keyframe solution's p99 5.8-8.9 ms with it, 2.9 without)
     names, summary = _session(None)
-    assert names == {"MainThread"}
+    assert "fusion-live-source" not in names          # (other tests may have left threads of their own)
     assert summary.updates >= 390            # every keyframe of the 400 s (the alignment's catch-up included)
 
 

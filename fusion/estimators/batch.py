@@ -10,7 +10,6 @@ Long graphs recurse deeply in GTSAM's elimination: two orbits at 10 Hz keyframes
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import gtsam
@@ -23,39 +22,16 @@ from fusion.errors import EstimationError, FusionError
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import MAX_BIAS_PASSES
 from fusion.estimators.alignment import align
+from fusion.estimators.big_stack import run_with_big_stack
 from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      make_estimate, prior_graph)
 from fusion.estimators.calib_point import calibration_diagnostics, stale_intervals
 from fusion.estimators.problem import build_problem
 from fusion.types import Estimate, Measurements
 
-SOLVER_STACK_BYTES = 512 * 1024 * 1024
 GUIDE_AFTER_RAD = math.radians(10.0)   # the filter's attitude replaces the dead-reckoning once they differ by more
                                        # (well inside Levenberg-Marquardt's basin; a log the dead-reckoning holds
                                        # that well starts exactly as before)
-
-
-def run_with_big_stack(fn):
-    """Run fn() in a thread with a large stack; re-raise its exception in the caller."""
-    out: dict = {}
-
-    def target():
-        try:
-            out["value"] = fn()
-        except BaseException as exc:  # re-raised below in the calling thread
-            out["error"] = exc
-
-    old = threading.stack_size()
-    threading.stack_size(SOLVER_STACK_BYTES)
-    try:
-        th = threading.Thread(target=target, name="fusion-batch-solve")
-        th.start()
-    finally:
-        threading.stack_size(old)
-    th.join()
-    if "error" in out:
-        raise out["error"]
-    return out["value"]
 
 
 def guide_at_keyframes(prob, guide: Estimate | None):
@@ -201,7 +177,7 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
         return Rs, bs, Ps, Pbs, iters, graph.error(result), {"bias_passes": passes, **extra}
 
     try:
-        Rs, bs, Ps, Pbs, iters, err, extra = run_with_big_stack(solve)
+        Rs, bs, Ps, Pbs, iters, err, extra = run_with_big_stack(solve, "fusion-batch-solve")
     except RuntimeError as exc:
         # GTSAM's message runs over a dozen lines: its first sentence, and what it means here
         text = " ".join(str(exc).split())

@@ -30,6 +30,7 @@ from fusion import timing
 from fusion.estimators.base import EstimatorConfig, ProgressFn
 from fusion.estimators.bias_point import MAX_BIAS_PASSES
 from fusion.estimators.alignment import align
+from fusion.estimators.big_stack import run_with_big_stack
 from fusion.estimators.graph import (GraphBuilder, base_diagnostics, cov_body_to_ref, hard_iron_diagnostics,
                                      isam2_params, make_estimate, prior_graph)
 from fusion.estimators.calib_point import calibration_diagnostics, stale_intervals
@@ -201,6 +202,14 @@ class IncrementalGraph:
 
 
 def estimate_isam2(meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None) -> Estimate:
+    """Full-history iSAM2: the filtered estimate of each update and the smoothed trajectory at the end. On a
+    large-stack thread (fusion/estimators/big_stack.py): the re-build pass and the final back-substitution
+    recurse as deep as the chain of keyframes is long (a 24 h log overflowed the default 8 MB stack)."""
+    return run_with_big_stack(lambda: _estimate_isam2(meas, config, progress), "fusion-isam2-solve",
+                              profiled=True)
+
+
+def _estimate_isam2(meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None) -> Estimate:
     t_start = time.perf_counter()
     with timing.phase("build"):        # the factors; the solver updates inside are charged to solve / marginals
         prob = build_problem(meas, config)
