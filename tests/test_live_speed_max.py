@@ -84,3 +84,30 @@ def test_add_gyro_fast_path_keeps_the_checks_of_the_slow_one():
     p.add_gyro(np.array([last, last + 5, last + 4], dtype=np.int64), np.zeros((3, 3)))  # a repeat, then a step back
     assert p.gyro_t_ns.end == 14 and p.counts["gyro_out_of_order"] == 4
     assert np.all(np.diff(p.gyro_t_ns.array()) > 0)
+
+
+def test_a_block_that_fails_is_raised_after_the_rows_before_it():
+    """--speed max makes the next block ahead of time (between deliveries): a source that fails on its third
+    block still has the first two delivered whole before the error reaches the caller, as the prefetch
+    thread had them."""
+    import pytest
+
+    from fusion.errors import LogError
+
+    meas = simulate("orbit", duration_s=200.0, seed=2)
+    config = config_from_profiles(get_gyro_profile("mpu6050"), get_mag_profile("hmc5883l"), 100.0,
+                                  frame=default_frame(meas), lag_s=10.0)
+
+    class Failing(live.LogReplay):
+        def blocks(self):
+            for i, blk in enumerate(super().blocks()):
+                if i == 2:
+                    raise LogError("block 3: expected a chunk, got garbage")
+                yield blk
+
+    source = Failing(meas, config.frame)
+    first_two = sum(len(b.gyro_t_ns) for _, b in zip(range(2), live.LogReplay(meas, config.frame).blocks()))
+    session = live.LiveSession(source, config, live.LiveOptions(speed=None))
+    with pytest.raises(LogError, match="block 3"):
+        session.run()
+    assert session.estimator.counts["gyro_samples"] == first_two == 12000     # two 60 s blocks at 100 Hz

@@ -326,6 +326,8 @@ class _Inline:
             return next(self._blocks)
         except StopIteration:
             return _END
+        except Exception as exc:        # raised when the block is asked for (as _Prefetch does): the rows
+            return exc                  # before it are all delivered first
 
     def fill(self) -> None:
         """Make the next block now, if it is not made yet (the session calls it after a delivery's updates)."""
@@ -335,6 +337,8 @@ class _Inline:
     def get(self, give_up, timeout: Optional[float] = None) -> object:
         """The next block, None at the end (``give_up`` and ``timeout``: never waited on, the block is made)."""
         item, self._next = (self._make() if self._next is self._EMPTY else self._next), self._EMPTY
+        if isinstance(item, BaseException):
+            raise item
         return None if item is _END else item
 
     def close(self) -> None:
