@@ -84,7 +84,8 @@ def estimate(meas: Measurements, estimator: str = "isam2", options: Optional[Run
     s["model"] = setup.model_json()
     # once each: the setup and build_problem can reach the same finding (e.g. the dip against gravity checked
     # against IGRF and against a local field that kept IGRF's dip)
-    s["diagnostics"]["warnings"] = list(dict.fromkeys(list(setup.warnings) + list(s["diagnostics"].get("warnings") or [])))
+    found = list(setup.warnings) + list(s["diagnostics"].get("warnings") or [])
+    s["diagnostics"]["warnings"] = list(dict.fromkeys(found))
     mekf = None
     if estimator == "isam2" and check:
         # the design card's check: the iSAM2 estimate against a Kalman filter (the MEKF) on the same log
