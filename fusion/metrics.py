@@ -134,9 +134,11 @@ def effective_samples(x: np.ndarray) -> float:
 def chi2_band_of_mean(dof: int, n: float, prob: float = 0.95) -> tuple[float, float]:
     """Two-sided band of the mean of n independent chi-square(dof) values divided by n (n may be an
     effective, non-integer count: ``effective_samples``)."""
-    from scipy.stats import chi2
-    lo = chi2.ppf((1 - prob) / 2, dof * n) / n
-    hi = chi2.ppf(1 - (1 - prob) / 2, dof * n) / n
+    # scipy.special's inverse of the chi-square survival function: the same numbers as scipy.stats.chi2.ppf
+    # (which it calls), without scipy.stats' import (0.5 s of every fusion run)
+    from scipy.special import chdtri
+    lo = chdtri(dof * n, 1 - (1 - prob) / 2) / n
+    hi = chdtri(dof * n, (1 - prob) / 2) / n
     return float(lo), float(hi)
 
 

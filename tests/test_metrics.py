@@ -89,3 +89,22 @@ def test_effective_samples_of_white_and_correlated_series():
     assert n / 19.0 * 0.75 < effective_samples(x) < n / 19.0 * 1.25
     lo, hi = chi2_band_of_mean(3, n / 19.0)
     assert lo < 3.0 < hi and hi - lo < 0.3                  # ~1050 values: 3 +- 0.15
+
+
+def test_chi2_band_is_scipy_stats_without_importing_it():
+    # scipy.special's chdtri gives scipy.stats.chi2.ppf's numbers; scipy.stats' import cost 0.5 s of every run
+    import subprocess
+    import sys
+
+    import pytest
+    from scipy.stats import chi2
+
+    from fusion.metrics import chi2_band_of_mean
+    for dof, n in ((3, 81.3), (3, 2.0), (2, 1e5)):
+        lo, hi = chi2_band_of_mean(dof, n)
+        assert lo == pytest.approx(chi2.ppf(0.025, dof * n) / n, rel=1e-12)
+        assert hi == pytest.approx(chi2.ppf(0.975, dof * n) / n, rel=1e-12)
+    code = ("import sys; from fusion.metrics import chi2_band_of_mean; chi2_band_of_mean(3, 50.0); "
+            "print('scipy.stats' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
