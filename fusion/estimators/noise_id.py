@@ -87,6 +87,15 @@ MOTION_SLOPE = 2.0             # d log nd / d log tau above which the curve is m
                                # model's DLPF: at most tau^1.5); white noise is flat
 
 
+def _hadamard_blocks(means: np.ndarray, tau_s: float) -> np.ndarray:
+    """nd^2 per block of HADAMARD_BLOCK overlapping triples of consecutive tau-means (mean over the axes):
+    (m_k+2 - 2 m_k+1 + m_k)^2 / 6 * tau, what ``white_noise`` ranks and pools."""
+    h = means[2:] - 2.0 * means[1:-1] + means[:-2]             # overlapping triples
+    val = np.mean(h**2, axis=1) / 6.0 * tau_s
+    nb = len(val) // HADAMARD_BLOCK
+    return val[:nb * HADAMARD_BLOCK].reshape(nb, -1).mean(axis=1)
+
+
 def _quiet_pool(var: np.ndarray) -> np.ndarray:
     """The windows whose variance lies below QUIET_FACTOR x the lower quartile (module docstring)."""
     q = float(np.percentile(var, 25))
@@ -110,11 +119,7 @@ def quiet_consistency(statistic: str, n_win: int = 0) -> float:
     "windows" (``_window_stats`` of ``n_win`` first differences)."""
     rng = np.random.default_rng(CONSISTENCY_SEED)
     if statistic == "hadamard":
-        x = rng.standard_normal((CONSISTENCY_VALUES // 3, 3))
-        h = x[2:] - 2.0 * x[1:-1] + x[:-2]
-        val = np.mean(h**2, axis=1) / 6.0                      # unit variance, tau = 1: E[val] = 1
-        nb = len(val) // HADAMARD_BLOCK
-        pool = val[:nb * HADAMARD_BLOCK].reshape(nb, -1).mean(axis=1)
+        pool = _hadamard_blocks(rng.standard_normal((CONSISTENCY_VALUES // 3, 3)), 1.0)   # unit variance: E = 1
         return float(np.mean(pool[_quiet_pool(pool)]))
     if statistic == "windows":
         k = max(500, CONSISTENCY_VALUES // (3 * int(n_win)))
@@ -159,11 +164,7 @@ def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEs
         if m * dt_s > HADAMARD_TAU_S or len(x) // m < 3 * HADAMARD_BLOCK:
             break
         k = len(x) // m
-        means = x[:k * m].reshape(k, m, 3).mean(axis=1)
-        h = means[2:] - 2.0 * means[1:-1] + means[:-2]             # overlapping triples
-        val = np.mean(h**2, axis=1) / 6.0 * (m * dt_s)             # nd^2 per triple (mean over axes)
-        nb = len(val) // HADAMARD_BLOCK
-        blocks = val[:nb * HADAMARD_BLOCK].reshape(nb, -1).mean(axis=1)
+        blocks = _hadamard_blocks(x[:k * m].reshape(k, m, 3).mean(axis=1), m * dt_s)
         quiet = _quiet_pool(blocks)
         if not quiet.any():
             break
