@@ -10,9 +10,8 @@ lazily inside a phase (ppigrf inside ``field``) are charged to that phase.
 
 Off (the default), ``phase`` is a no-op and nothing is kept. Only the main thread's phases count (one
 stack, one command per process): work in other threads (the live replay's prefetch, a Dask worker's
-tasks) is charged to the main thread's phase that waits for it; the batch solve's thread measures its
-own times and the caller adds them; isam2's thread, which the main thread only waits for, counts in its
-place (``as_main``).
+tasks) is charged to the main thread's phase that waits for it; the isam2 and batch solver threads, which
+the main thread only waits for, count in its place (``as_main``).
 Written here rather than with cProfile: cProfile's per-call overhead doubles the run and names
 functions, not the pipeline's phases.
 """

@@ -111,17 +111,14 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
     al = align(prob, meas, config)
     K = prob.n_keyframes
     counts0 = dict(prob.counts)      # the builder counts what it adds: every pass starts from the same counts
-    t_guide = time.perf_counter()
-    guide = initial_guide(prob, meas, config)
+    with timing.phase("build"):
+        guide = initial_guide(prob, meas, config)
     prob.counts = dict(counts0)
-    t_guide = time.perf_counter() - t_guide
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(50)
     params.setRelativeErrorTol(1e-9)
     params.setAbsoluteErrorTol(1e-9)
     params.setLinearSolverType("MULTIFRONTAL_QR")
-
-    seconds = {"build": t_guide, "solve": 0.0}   # the solve thread's phase times, added to the profile below
 
     def solve():
         # every interval re-built about the solved bias until that point stops moving (bias_point.py;
@@ -138,15 +135,13 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             # the previous pass's graph, initial values and optimizer freed before the next graph is built
             # (issue #17: else two whole-log graphs are alive at once, the peak of a multi-hour batch)
             graph = values = opt = None
-            t0 = time.perf_counter()
-            graph, values = build_graph(prob, config, al, bias_hat, init, progress if passes == 1 else None,
-                                        calib_hat, guide=guide)
-            t1 = time.perf_counter()
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-            result = opt.optimize()
+            with timing.phase("build"):
+                graph, values = build_graph(prob, config, al, bias_hat, init, progress if passes == 1 else None,
+                                            calib_hat, guide=guide)
+            with timing.phase("solve"):
+                opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+                result = opt.optimize()
             iters += opt.iterations()
-            seconds["build"] += t1 - t0
-            seconds["solve"] += time.perf_counter() - t1
             b_new = np.array([result.atVector(B(k)) for k in range(K)])
             ks = np.arange(K - 1)
             c_new = c_old = None
@@ -160,24 +155,23 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             calib_hat = c_new if config.gyro_calibration else calib_hat
             if not stale:
                 break
-        t2 = time.perf_counter()
         values = opt = None           # the optimizer's copy of the values and its linear system, before the marginals
-        marg = gtsam.Marginals(graph, result)
-        Rs, bs, Ps, Pbs = [], [], [], []
-        for k in range(K):
-            Rm = result.atRot3(R(k)).matrix()
-            Rs.append(Rm)
-            bs.append(np.asarray(result.atVector(B(k))))
-            Ps.append(cov_body_to_ref(Rm, np.asarray(marg.marginalCovariance(R(k)))))
-            Pbs.append(np.asarray(marg.marginalCovariance(B(k))))
-        extra = hard_iron_diagnostics(result.atVector, marg.marginalCovariance) if config.hard_iron else {}
-        if config.gyro_calibration:
-            extra.update(calibration_diagnostics(result.atVector, marg.marginalCovariance, config))
-        seconds["marginals"] = time.perf_counter() - t2
+        with timing.phase("marginals"):
+            marg = gtsam.Marginals(graph, result)
+            Rs, bs, Ps, Pbs = [], [], [], []
+            for k in range(K):
+                Rm = result.atRot3(R(k)).matrix()
+                Rs.append(Rm)
+                bs.append(np.asarray(result.atVector(B(k))))
+                Ps.append(cov_body_to_ref(Rm, np.asarray(marg.marginalCovariance(R(k)))))
+                Pbs.append(np.asarray(marg.marginalCovariance(B(k))))
+            extra = hard_iron_diagnostics(result.atVector, marg.marginalCovariance) if config.hard_iron else {}
+            if config.gyro_calibration:
+                extra.update(calibration_diagnostics(result.atVector, marg.marginalCovariance, config))
         return Rs, bs, Ps, Pbs, iters, graph.error(result), {"bias_passes": passes, **extra}
 
     try:
-        Rs, bs, Ps, Pbs, iters, err, extra = run_with_big_stack(solve, "fusion-batch-solve")
+        Rs, bs, Ps, Pbs, iters, err, extra = run_with_big_stack(solve, "fusion-batch-solve", profiled=True)
     except RuntimeError as exc:
         # GTSAM's message runs over a dozen lines: its first sentence, and what it means here
         text = " ".join(str(exc).split())
@@ -187,8 +181,6 @@ def estimate_batch(meas: Measurements, config: EstimatorConfig, progress: Progre
             hint = ("; the log leaves the attitude (nearly) unobservable for a whole-log solve, e.g. one field "
                     "direction that hardly sweeps and no gravity: --estimator isam2 or mekf report it with their sigmas")
         raise EstimationError(f"batch solve failed on {meas.source or 'measurements'}: {first}{hint}") from None
-    for name, sec in seconds.items():          # FUSION_PROFILE phases (fusion/timing.py)
-        timing.add(name, sec)
     if progress is not None:
         progress(2 * K, 2 * K)
     diag = base_diagnostics(prob, al, config)
