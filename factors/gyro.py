@@ -89,12 +89,16 @@ def rotation_params(noise_density_rad_s_sqrt_hz: float) -> gtsam.PreintegratedRo
 
 
 def preintegrate(params: gtsam.PreintegratedRotationParams, omega_body_rad_s: np.ndarray,
-                 dt_s: np.ndarray, bias_hat_rad_s: np.ndarray) -> gtsam.PreintegratedAhrsMeasurements:
+                 dt_s: np.ndarray, bias_hat_rad_s: np.ndarray, extra_cov_rad2=None) -> gtsam.PreintegratedAhrsMeasurements:
     """Preintegrate gyro samples (n, 3) held for dt_s (n,) about the bias linearisation point (GTSAM's
-    ``integrateMeasurement`` recursion in one compiled call: module docstring)."""
+    ``integrateMeasurement`` recursion in one compiled call: module docstring). ``extra_cov_rad2`` (3x3, body
+    axes at the interval's end): noise the white-noise model does not hold, added to the covariance (a
+    clipped gyro's missing rotation, fusion.saturation)."""
     b = own_array(bias_hat_rad_s).reshape(3)
     dR, D, cov, t_sum = _preintegrate(own_array(omega_body_rad_s).reshape(-1, 3), own_array(dt_s).reshape(-1), b,
                                       own_array(params.getGyroscopeCovariance()))
+    if extra_cov_rad2 is not None:
+        cov = cov + 0.5 * (extra_cov_rad2 + np.transpose(extra_cov_rad2))
     return gtsam.PreintegratedAhrsMeasurements(params, b, t_sum, gtsam.Rot3(dR), D, cov)
 
 

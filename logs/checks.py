@@ -16,9 +16,8 @@ Values (gyro, magnetometer, accelerometer): a component that is +-inf or beyond
 ``VALUE_LIMIT`` (1e12, not a measurement in any unit) makes its row NaN, "not measured", as the
 log contract says (counted in ``notes['<role>_invalid']``, and so in ``<role>_nan``); an
 all-zero magnetometer row (a driver's placeholder: the geomagnetic field is never zero) is NaN too
-(``notes['mag_zero']``). Saturation: a gyro axis whose extreme value (per sign) repeats exactly in
-more than ``SATURATION_MIN_SAMPLES`` (5) samples, more than twice as often as the next value below
-it, at a level above ``SATURATION_MIN_RAD_S``, sits at the sensor's clip level:
+(``notes['mag_zero']``). Saturation (``fusion.saturation``'s rule: an extreme value per axis and sign that repeats exactly, far more
+often than the next value below it):
 ``notes['gyro_saturated']`` = rows at a clip level, ``notes['gyro_saturation_level_rad_s']`` = the
 largest such level (None without), and a warning. A ``/truth/attitude`` quaternion that is not of
 unit norm (within ``TRUTH_QUAT_NORM_TOL``) is a ``LogError``.
@@ -38,6 +37,7 @@ import numpy as np
 
 from fusion.errors import LogError, LogUnitsError
 from fusion.gaps import gap_steps
+from fusion.saturation import clip_levels, clip_mask
 from fusion.types import Orbit
 
 # Units gate (see module docstring). Thresholds are in SI units, tesla and rad/s.
@@ -55,8 +55,6 @@ _MAG_UNIT_GUESSES = (
 
 VALUE_LIMIT = 1e12                    # |component| above this is no measurement in any unit
 MAX_GAPS_LISTED = 1000
-SATURATION_MIN_SAMPLES = 5
-SATURATION_MIN_RAD_S = 0.01           # 0.57 deg/s: above Earth rate and resting noise, below any full scale
 TRUTH_QUAT_NORM_TOL = 1e-3
 
 
@@ -120,28 +118,13 @@ def timing_notes(stamp_ns: np.ndarray, role: str, notes: dict) -> None:
 
 
 def saturation(omega_body_rad_s: np.ndarray) -> tuple[int, Optional[float]]:
-    """(rows at a clip level, the largest clip level in rad/s or None): rule in the module docstring."""
+    """(rows at a clip level, the largest clip level in rad/s or None): the rule is fusion.saturation's."""
     ok = valid_rows(omega_body_rad_s)
     w = omega_body_rad_s if ok.all() else omega_body_rad_s[ok]
-    if w.shape[0] == 0:
+    levels = clip_levels(w)
+    if levels is None:
         return 0, None
-    at_clip = np.zeros(len(w), dtype=bool)
-    level_max = None
-    for axis in range(w.shape[1]):
-        column = w[:, axis]
-        for sign, level in ((1.0, float(column.max())), (-1.0, -float(column.min()))):
-            if level <= SATURATION_MIN_RAD_S:
-                continue
-            at = column == sign * level
-            n_at = int(np.count_nonzero(at))
-            if n_at <= SATURATION_MIN_SAMPLES or n_at == len(column):
-                continue
-            below = sign * column[~at]
-            n_next = int(np.count_nonzero(below == below.max()))
-            if n_at > 2 * n_next:
-                at_clip |= at
-                level_max = level if level_max is None else max(level_max, level)
-    return int(np.count_nonzero(at_clip)), level_max
+    return int(np.count_nonzero(clip_mask(w, levels).any(axis=1))), float(np.nanmax(levels))
 
 
 R_EARTH_DIPOLE_M = 6.3712e6           # the radius at which the geomagnetic 15-70 uT is quoted (IGRF's reference)

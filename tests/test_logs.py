@@ -650,9 +650,9 @@ def test_logs_imports_no_estimator_or_cli():
     # one definition of a gap (fusion.gaps, numpy only); not the package root `fusion`, whose __init__
     # reaches fusion.api and so logs/ again (an import cycle); fusion.heap (ctypes only: the writer gives its
     # freed chunk buffers back to the system, issue #17); fusion.constants (numbers only: GM for the units gate's
-    # orbit radius)
+    # orbit radius); fusion.saturation (numpy only: the one definition of a clipped gyro sample, as fusion.gaps)
     allowed = {"fusion.types", "fusion.errors", "fusion.units", "fusion.atomic", "fusion.version", "fusion.gaps",
-               "fusion.heap", "fusion.constants"}
+               "fusion.heap", "fusion.constants", "fusion.saturation"}
     for path in (REPO / "logs").glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):

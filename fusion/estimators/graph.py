@@ -40,6 +40,7 @@ factors sharing one noise model, the innovation gate on all samples at once).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gtsam
@@ -57,7 +58,7 @@ from fusion.estimators import gates, gravity_windows, rotations
 from fusion.estimators.alignment import Alignment, align
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.calib_point import calibration_prior_sigmas
-from fusion.estimators.problem import Problem
+from fusion.estimators.problem import Problem, clip_cov, clip_var_after
 from fusion.types import Estimate
 
 
@@ -138,6 +139,18 @@ class GraphBuilder:
         al = self.resets.get(k)
         return None if al is None else gtsam.Rot3(al.R_ref_body0)
 
+    def _clip_cov(self, k: int, t: np.ndarray, w: np.ndarray, bias_hat: np.ndarray):
+        """The covariance the interval's clipped gyro samples add to its rotation (problem.clip_cov), or None."""
+        p = self.prob
+        i0, i1 = int(p.kf_gyro_idx[k]), int(p.kf_gyro_idx[k + 1])
+        t_end = int(p.gyro_t_ns[i1])
+
+        def to_end(rows):
+            q = np.append(p.gyro_t_ns[i0 + rows + 1], t_end)
+            dR = rotations.partial_rotations(self._carry_rates(w), t, t_end, q, bias_hat)
+            return np.einsum("nji,jk->nik", dR[:-1], dR[-1])            # DeltaR(after row -> end)
+        return clip_cov(p, i0, i1, to_end)
+
     def _gap_interval(self, k: int, bias_hat: np.ndarray):
         """Interval k -> k+1 spans a gyro gap: no rotation factor at all (nothing measured the motion);
         R(k+1) gets a fresh alignment's prior; the bias random walk spans the gap."""
@@ -160,17 +173,23 @@ class GraphBuilder:
             return self._gap_interval(k, bias_hat)
         t, w, dt_s = self._interval_gyro(k)
         graph = gtsam.NonlinearFactorGraph()
+        extra = self._clip_cov(k, t, w, bias_hat)
         if cfg.gyro_calibration:                # scale / cross-axis state C(0): the calibration factor instead
             cp = gc.preintegrate(w, dt_s, bias_hat, cfg.gyro_noise_density_rad_s_sqrt_hz, self.calib_hat)
-            delta_R = gtsam.Rot3(cp.delta_R)
+            if extra is not None:
+                cp = dataclasses.replace(cp, cov_rad2=cp.cov_rad2 + extra)
+            delta_R, cov_pim = gtsam.Rot3(cp.delta_R), cp.cov_rad2
             graph.add(gc.calibration_factor(cp, R(k), R(k + 1), B(k), C(0)))
         else:
-            pim = gyro.preintegrate(self.params, w, dt_s, bias_hat)
-            delta_R = pim.deltaRij()
+            pim = gyro.preintegrate(self.params, w, dt_s, bias_hat, extra)
+            delta_R, cov_pim = pim.deltaRij(), pim.preintMeasCov()
             graph.add(gyro.gyro_factor(R(k), R(k + 1), B(k), pim))
         if self.predicted is not None:          # the innovation gate's prediction of R(k+1)
             Rk, P = self.predicted
             R_pred = Rk @ delta_R.matrix()
+            # the interval's own rotation noise (body axes of R(k+1)), in the reference axes: the white noise's
+            # is tiny, a clipped gyro's is not (fusion.saturation), and it must not gate the samples after it
+            P = P + R_pred @ cov_pim @ R_pred.T
             if cfg.gyro_calibration and self.calib_cov is not None:
                 # the calibration's uncertainty turns the prediction too: D_m Sigma_m D_m^T (body axes of
                 # R(k+1)), in the reference axes; without it an unconverged scale gates good samples
@@ -234,8 +253,12 @@ class GraphBuilder:
         rest = gravity_windows.is_rest(spread, rate, REST_SPREAD_M_S2, REST_RATE_RAD_S)
         # the mean's error beyond the motion (factors/gravity.py); the samples' spread is motion, which the
         # velocity change models, and the white noise averages to ~0.002 m/s^2 over a window
-        graph.add(gravity.velocity_gravity_factor(R(j), V(j - 1), V(j), f, self.up_ref, p.gravity_m_s2, T,
-                                                  gravity.ACCEL_SIGMA_M_S2))
+        sigma = gravity.ACCEL_SIGMA_M_S2
+        if p.gyro_clipped is not None:       # the window's samples carried through clipped gyro samples
+            v = clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), t)
+            if v is not None:
+                sigma = math.sqrt(sigma ** 2 + p.gravity_m_s2 ** 2 * float(np.mean(v)))
+        graph.add(gravity.velocity_gravity_factor(R(j), V(j - 1), V(j), f, self.up_ref, p.gravity_m_s2, T, sigma))
         self.add_velocity_process(graph, j, T, at_rest=rest)
         p.counts["gravity_used"] += 1
         p.counts["gravity_rest"] += int(rest)
@@ -343,6 +366,10 @@ class GraphBuilder:
             self.last_to_end = (j, s1 - 1, to_end[-1])
         b_ref = p.b_ref_T[s0:s1]
         sig = magnetometer.effective_sigma_T(cfg.mag_sigma_T, b_ref, cfg.gyro_noise_density_rad_s_sqrt_hz, dts)
+        if j > 0 and p.gyro_clipped is not None:      # carried through clipped gyro samples (fusion.saturation)
+            v = clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), p.mag_t_ns[s0:s1])
+            if v is not None:
+                sig = np.sqrt(sig ** 2 + np.sum(b_ref ** 2, axis=1) * v)
         if cfg.mag_dip_gate_deg > 0 and j > 0:
             if self._pred is None and self.mag_keep is not None and j in self.dip_keep:
                 keep = self.dip_keep[j]                  # rebuild_interval: the recorded decisions

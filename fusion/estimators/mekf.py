@@ -130,7 +130,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusion import frames
+from fusion import frames, saturation
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
 from fusion.errors import ConfigError, EstimationError
 from fusion.estimators import gates
@@ -225,6 +225,16 @@ def estimate_mekf(meas: Measurements, config: EstimatorConfig, progress: Progres
     return est
 
 
+def clip_noise(prob) -> tuple[np.ndarray, np.ndarray]:
+    """The clipped gyro runs of the whole log as the filter's extra process noise (fusion.saturation): (gyro
+    sample indices where a run ends (m,), variances (m, 3) rad^2 about the body axes); empty without any."""
+    if prob.gyro_clipped is None:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    dt_s = np.diff(prob.gyro_t_ns) * 1e-9
+    rows, var = saturation.run_variances(prob.gyro_clipped[:-1], dt_s, prob.gyro_clip_level_rad_s)
+    return np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(var, dtype=float)
+
+
 def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: ProgressFn = None,
              options: MEKFConfig = MEKFConfig(), start=None) -> Estimate:
     """The filter on a prepared ``fusion.estimators.problem.Problem`` (what the benchmark times); ``start``:
@@ -269,7 +279,9 @@ def run_mekf(prob, meas: Measurements, config: EstimatorConfig, progress: Progre
                                                               and yaw_mode == 0) else 0.0
     dip_ref = np.ascontiguousarray(np.radians(gates.dip_deg(b_ref, g_ref))) if dip_gate_rad > 0.0 else np.zeros(M)
     reopen_ns = int(round(config.mag_max_rejection_s * 1e9))
-    noise = (nd2, rw2, r_var, yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns)
+    clip_rows, clip_var = clip_noise(prob)
+    noise = (nd2, rw2, r_var, yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, clip_rows,
+             clip_var)
     dip_since: dict = {}               # hypothesis id -> start of its current run of dip rejections (ns)
     gated_out = np.zeros(M, dtype=bool)
     # outputs start as NaN and every kernel output is checked: an epoch the kernel did not write can never

@@ -298,12 +298,25 @@ def dip_gate(q, P, bm, g_ref, dip_ref_rad, gate_rad, reopen_ns, since, h, tm, Rk
     return True
 
 @maybe_njit
+def add_clip_noise(q, P, var_body, Rk):
+    """A clipped gyro run's missing rotation (fusion.saturation), variances ``var_body`` (3,) rad^2 about the
+    body axes, added to the attitude error's covariance about the reference axes: P11 += R diag(v) R^T."""
+    _quat_to_matrix_into(q, Rk)
+    for r in range(3):
+        for col in range(3):
+            P[r, col] += Rk[r, 0] * var_body[0] * Rk[col, 0] + Rk[r, 1] * var_body[1] * Rk[col, 1] \
+                + Rk[r, 2] * var_body[2] * Rk[col, 2]
+
+
+@maybe_njit
 def run_compiled(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J, nd2, rw2, r_var,
-                  yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, dip_since,
-                  out_q, out_b, out_P, out_nis, out_J, out_gated):
+                  yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, clip_rows, clip_var,
+                  dip_since, out_q, out_b, out_P, out_nis, out_J, out_gated):
     """Epochs [m0, m1) for every hypothesis in (q, b, P, J); outputs at [m - m0]. Returns (i, t_cur).
     ``dip_gate_rad`` > 0 (ground, with gravity): a sample whose dip against the predicted vertical is off the
-    reference's (``dip_ref``, rad) by more than it is not used (``out_gated`` 1), per hypothesis."""
+    reference's (``dip_ref``, rad) by more than it is not used (``out_gated`` 1), per hypothesis.
+    ``clip_rows`` (sorted gyro sample indices) / ``clip_var`` (rad^2 per body axis): clipped runs that end at
+    those samples; their variance is added once the sample's hold is complete (``add_clip_noise``)."""
     n_hyp = q.shape[0]
     n_gyro = gyro_t.shape[0]
     Rk = np.empty((3, 3))
@@ -319,16 +332,22 @@ def run_compiled(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P,
     Hh = np.empty(3)
     PHh = np.empty(6)
     Kh = np.empty(6)
+    n_clip = clip_rows.shape[0]
     for m in range(m0, m1):
         tm = mag_t[m]
         i_end = i
+        c0 = np.searchsorted(clip_rows, i) if n_clip > 0 else 0
         for h in range(n_hyp):
             ii = i
             tc = t_cur
+            ci = c0
             while ii + 1 < n_gyro and gyro_t[ii + 1] <= tm:
                 dt = (gyro_t[ii + 1] - tc) * 1e-9
                 if dt > 0.0:
                     _propagate(q[h], b[h], P[h], omega[ii], dt, nd2, rw2, Rk, Bm, V)
+                if ci < n_clip and clip_rows[ci] == ii:
+                    add_clip_noise(q[h], P[h], clip_var[ci], Rk)
+                    ci += 1
                 tc = gyro_t[ii + 1]
                 ii += 1
             if tm > tc:

@@ -49,7 +49,7 @@ def _so3_coefficients_vec(th2: np.ndarray):
     return c, d, hs, hc
 
 
-def _propagate_interval_np(q, b, P, omega_k, dt_k, nd2, rw2):
+def _propagate_interval_np(q, b, P, omega_k, dt_k, nd2, rw2, clip_steps=None, clip_var=None):
     """All holds between two magnetometer epochs at once (the numpy path; module docstring).
 
     With the reference-frame error every step's Phi_k = [[I, B_k], [0, I]], so the interval's product is
@@ -93,6 +93,11 @@ def _propagate_interval_np(q, b, P, omega_k, dt_k, nd2, rw2):
     P[:3, 3:] = V + Q12
     P[3:, :3] = (V + Q12).T
     P[3:, 3:] += q22.sum() * _EYE3
+    if clip_steps is not None and len(clip_steps):
+        # clipped runs ending at these steps (fusion.saturation): R diag(v) R^T with R the attitude after the
+        # step; the attitude-only noise passes the later steps' Phi = [[I, S], [0, I]] unchanged
+        R_after = np.concatenate([Rk[1:], _quat_to_matrix_vec(q[None])])[clip_steps]
+        P[:3, :3] += np.einsum("nij,nj,nkj->ik", R_after, clip_var, R_after)
 
 
 def _quat_to_matrix_vec(q):
@@ -146,8 +151,8 @@ def _update_heading_np(q, b, P, bm, br, r_var, enu):
 
 
 def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J, nd2, rw2, r_var,
-               yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, dip_since,
-               out_q, out_b, out_P, out_nis, out_J, out_gated):
+               yaw_mode, g_meas, g_use, g_ref, g_var, dip_gate_rad, dip_ref, reopen_ns, clip_rows, clip_var,
+               dip_since, out_q, out_b, out_P, out_nis, out_J, out_gated):
     """The same filter as ``run_compiled`` in numpy (the fallback and the benchmark baseline): the holds
     between two epochs are propagated together (``_propagate_interval_np``), the update is the same."""
     Rk = np.empty((3, 3))                    # dip_gate's scratch
@@ -160,9 +165,11 @@ def run_numpy(gyro_t, omega, mag_t, b_meas, b_ref, m0, m1, i, t_cur, q, b, P, J,
         held = np.arange(i, i_end + 1)
         keep = dt_k > 0.0
         dt_k, held = dt_k[keep], held[keep]
+        c0, c1 = np.searchsorted(clip_rows, [i, i_end])      # runs whose last hold completes in this epoch
+        steps = np.searchsorted(held, clip_rows[c0:c1])
         for h in range(q.shape[0]):
             if len(dt_k):
-                _propagate_interval_np(q[h], b[h], P[h], omega[held], dt_k, nd2, rw2)
+                _propagate_interval_np(q[h], b[h], P[h], omega[held], dt_k, nd2, rw2, steps, clip_var[c0:c1])
         i, t_cur = i_end, tm
         for h in range(q.shape[0]):
             gated = dip_gate_rad > 0.0 and dip_gate(q[h], P[h], b_meas[m], g_ref, dip_ref[m], dip_gate_rad,

@@ -1,0 +1,107 @@
+"""A gyro that clips (fusion.saturation): the estimators widen its covariance across the clipped runs instead of
+trusting the clipped rates, so the magnetometer and gravity hold the attitude there."""
+import numpy as np
+import pytest
+
+from fusion import saturation
+from fusion.api import estimate
+from fusion.estimators.mekf import run_mekf
+from fusion.estimators.mekf_config import MEKFConfig
+from fusion.estimators.problem import build_problem, clip_cov, clip_var_after
+from fusion.estimators.setup import RunOptions, resolve
+from fusion.frames import quat_wxyz_to_rotation
+from fusion.simulate import simulate
+from fusion.units import DEG2RAD
+
+
+def test_a_run_costs_the_level_times_its_clipped_time():
+    # 200 Hz; x clipped over samples 3-6 (4 samples, 20 ms), z over 5-6 (10 ms): both runs end at sample 6
+    dt = np.full(12, 0.005)
+    mask = np.zeros((12, 3), bool)
+    mask[3:7, 0] = True
+    mask[5:7, 2] = True
+    mask[9, 1] = True                         # y: one sample
+    level = np.array([250.0, 500.0, 250.0]) * DEG2RAD
+    rows, var = saturation.run_variances(mask, dt, level)
+    assert rows.tolist() == [6, 9]
+    np.testing.assert_allclose(var[0], [(level[0] * 0.020) ** 2, 0.0, (level[2] * 0.010) ** 2], rtol=1e-12)
+    np.testing.assert_allclose(var[1], [0.0, (level[1] * 0.005) ** 2, 0.0], rtol=1e-12)
+
+
+def test_clip_levels_find_a_clipped_side_and_not_a_smooth_signal():
+    rng = np.random.default_rng(0)
+    w = rng.normal(0.0, 1.0, (2000, 3))
+    assert saturation.clip_levels(w) is None                # Gaussian rates: no value repeats
+    w[:40, 1] = 3.5                                         # +y held at a level 40 times
+    levels = saturation.clip_levels(np.clip(w, None, 3.5))
+    assert levels[1, 0] == 3.5 and np.isnan(levels[1, 1]) and np.all(np.isnan(levels[[0, 2]]))
+    mask = saturation.clip_mask(w, levels)
+    assert mask[:, 1].sum() == np.count_nonzero(w[:, 1] == 3.5) and not mask[:, [0, 2]].any()
+
+
+@pytest.fixture(scope="module")
+def clipped_walk():
+    """Two minutes of the handheld walk with the thesis's MPU6050 (+-250 deg/s): its swings peak near 370 deg/s,
+    so ~8 % of the samples clip (21 % inside the swinging phases)."""
+    meas = simulate("handheld", duration_s=120.0, seed=1, gyro_profile="mpu6050")
+    cfg = resolve(meas, RunOptions(frame="enu")).config
+    return meas, cfg
+
+
+def test_the_clipped_runs_widen_the_rotation_factor_and_the_carried_samples(clipped_walk):
+    meas, cfg = clipped_walk
+    prob = build_problem(meas, cfg)
+    n = prob.counts["gyro_clipped_samples"]
+    assert 0.03 * len(prob.omega) < n < 0.2 * len(prob.omega)
+    assert any("clip level" in w for w in prob.warnings)
+    k = int(np.nonzero([prob.gyro_clipped[prob.kf_gyro_idx[j]:prob.kf_gyro_idx[j + 1]].any()
+                        for j in range(len(prob.kf_t_ns) - 1)])[0][0])
+    i0, i1 = int(prob.kf_gyro_idx[k]), int(prob.kf_gyro_idx[k + 1])
+    rows, var = saturation.run_variances(prob.gyro_clipped[i0:i1], np.diff(prob.gyro_t_ns[i0:i1 + 1]) * 1e-9,
+                                         prob.gyro_clip_level_rad_s)
+    # transported by rotations, the covariance keeps its trace (the runs' total variance)
+    cov = clip_cov(prob, i0, i1, lambda r: np.repeat(np.eye(3)[None], len(r), axis=0))
+    assert np.trace(cov) == pytest.approx(var.sum(), rel=1e-12)
+    # a sample carried from the interval's start passes every run; one at its end, none
+    v = clip_var_after(prob, i0, i1, np.array([prob.gyro_t_ns[i0], prob.gyro_t_ns[i1]]))
+    assert v[0] == pytest.approx(var.sum(), rel=1e-12) and v[1] == 0.0
+    # sigma = L tau: one run of 10 ms at 250 deg/s is 2.5 deg
+    assert np.degrees(np.sqrt(var.max())) >= 250.0 * 0.005
+
+
+def _tilt_and_nees(meas, name, cfg_overrides=None):
+    run = estimate(meas, name, check=False, frame="enu")
+    acc = run.summary["accuracy_per_sample"]
+    return np.asarray(acc["attitude_rms_per_axis_deg"]), acc["nees_mean"]
+
+
+def test_a_clipping_gyro_keeps_the_attitude(clipped_walk, monkeypatch):
+    # measured (seed 1, 120 s): isam2 tilt 4.3 / 3.2 deg RMS per axis, NEES 2.1; MEKF 2.6 / 6.2, NEES 2.0. The
+    # error is made in the swinging phases, where the gravity windows alone hold the tilt (sigma 9-14 deg
+    # there), and is gone within a second after them. Bound 10 deg per axis: above those, far below the ~27
+    # deg of an estimate that lost the attitude; NEES below 6: the sigmas say how little is known there
+    meas, _ = clipped_walk
+    for name in ("isam2", "mekf"):
+        rms, nees = _tilt_and_nees(meas, name)
+        assert np.all(rms[:2] < 10.0), (name, rms)
+        assert nees < 6.0, (name, nees)
+    # the control: without the clipped runs' covariance the same log is lost (101 deg RMS on 300 s before)
+    monkeypatch.setattr(saturation, "clip_levels", lambda w: None)
+    rms, nees = _tilt_and_nees(meas, "isam2")
+    assert np.max(rms[:2]) > 20.0 and nees > 100.0
+
+
+def test_the_filter_loops_agree_with_a_clipping_gyro():
+    # the compiled and the numpy MEKF add the clipped runs' noise at the same samples: agreement to 1e-9
+    meas = simulate("handheld", duration_s=40.0, seed=2, gyro_profile="mpu6050")
+    cfg = resolve(meas, RunOptions(frame="enu")).config
+    prob = build_problem(meas, cfg)
+    assert prob.counts["gyro_clipped_samples"] > 100
+    fast = run_mekf(prob, meas, cfg, options=MEKFConfig())
+    slow = run_mekf(prob, meas, cfg, options=MEKFConfig(use_numba=False))
+    ang = (quat_wxyz_to_rotation(fast.q_ref_body_wxyz) * quat_wxyz_to_rotation(slow.q_ref_body_wxyz).inv()).magnitude()
+    assert ang.max() < 1e-9
+    A, B = fast.cov_att_rad2, slow.cov_att_rad2
+    sig = np.sqrt(np.einsum("nii->ni", B))
+    assert np.max(np.abs(A - B) / (sig[:, :, None] * sig[:, None, :])) < 1e-9
+    assert np.degrees(sig.max()) > 10.0            # the swings widened it (the white noise alone: < 2 deg)
