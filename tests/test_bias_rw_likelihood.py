@@ -1,15 +1,10 @@
-"""The bias random walk of an unnamed gyro from the data (fusion.estimators.bias_rw): without gravity by the MEKF's
-innovation likelihood (a tactical-grade gyro no longer gets a consumer MEMS gyro's 2e-5), with gravity by the
-graph's evidence."""
+"""The bias random walk of an unnamed gyro without gravity, by the MEKF's innovation likelihood
+(fusion.estimators.bias_rw): a tactical-grade gyro no longer gets a consumer MEMS gyro's 2e-5."""
 from __future__ import annotations
-
-import dataclasses
 
 import pytest
 
-from fusion import sensors
 from fusion.api import estimate
-from fusion.estimators.bias_rw import evidence_bias_rw
 from fusion.estimators.setup import RunOptions, resolve
 from fusion.simulate import simulate
 
@@ -33,34 +28,9 @@ def test_an_unnamed_gyro_in_orbit_gets_its_random_walk_from_the_data(gyro, rw_tr
     assert a["attitude_rms_deg"] <= 1.2 * n["attitude_rms_deg"], (a["attitude_rms_deg"], n["attitude_rms_deg"])
 
 
-@pytest.fixture
-def walk_gyro(monkeypatch):
-    """A BMI160 whose bias walks at ``rw`` (a profile registered for the test only; the log names none)."""
-    def make(rw):
-        monkeypatch.setitem(sensors.GYRO_PROFILES, "bmi160-walk",
-                            dataclasses.replace(sensors.BMI160, name="bmi160-walk", bias_rw_rad_s2_sqrt_hz=rw))
-        return simulate("handheld", duration_s=120.0, seed=3, gyro_profile="bmi160-walk", anonymous=True)
-    return make
-
-
-def test_a_ground_log_gets_a_fast_walk_from_the_graphs_evidence(walk_gyro):
-    # true 3e-4, 15x the default: measured 3.2e-4 picked, ~95 % interval 1e-4..3.2e-4, the default 3.1 nats
-    # below; the half decade each side is the grid's resolution
-    cfg = resolve(walk_gyro(3e-4), RunOptions(frame="enu"))
-    row = next(m for m in cfg.model if m.name == "gyro_bias_random_walk")
-    assert row.source.startswith("estimated from this log: the graph's evidence"), row
-    assert 1e-4 <= row.value <= 1e-3 and cfg.config.gyro_bias_rw_rad_s2_sqrt_hz == row.value
-
-
-def test_a_ground_log_that_cannot_tell_keeps_the_default(walk_gyro):
-    # true 5e-6: two minutes of a walk cannot tell it from 1e-4 (interval 1e-6..1e-4, flat to 1 nat): the
-    # default stays, and the source says why
-    rw, note = evidence_bias_rw(walk_gyro(5e-6), resolve(walk_gyro(5e-6), RunOptions(frame="enu")).config
-                                .replace(gyro_bias_rw_rad_s2_sqrt_hz=2e-5))
-    lo, hi = note["interval_rad_s2_sqrt_hz"]
-    assert note["kept_default"] and rw == 2e-5 and lo <= 5e-6 <= hi
+def test_a_ground_log_with_gravity_keeps_the_default_random_walk():
     run = estimate(simulate("handheld", duration_s=20.0, seed=4, anonymous=True), "isam2", check=False, frame="enu")
-    assert _rw_row(run).source.startswith("default") and "kept: inside the graph's evidence" in _rw_row(run).source
+    assert _rw_row(run).source.startswith("default"), _rw_row(run)
 
 
 def test_fixed_lag_on_an_unnamed_tactical_gyro_resolves_its_prior_before_marginalising():

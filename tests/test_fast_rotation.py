@@ -101,11 +101,9 @@ def test_defaults_calibrate_the_gyro_of_a_fast_rotation(fast_log):
 def test_without_the_calibration_state_a_fast_rotation_is_inconsistent(fast_log):
     run = _run(fast_log, gyro_calibration="off")
     acc = run.summary["accuracy_per_sample"]
-    # a 0.5 % scale error at 17 rad/s is a ~5 deg/s rate error: measured 3.96 deg and NEES 2,324 with the default
-    # random walk; the graph's evidence now takes part of the error for a faster walk (3.55 deg, NEES 272). The
-    # bounds (2.5 deg, 100) are far above what the state leaves (0.66 deg, NEES < 9), so the test fails if the
-    # error stops mattering
-    assert acc["attitude_rms_deg"] > 2.5 and acc["nees_mean"] > 100.0, acc
+    # a 0.5 % scale error at 17 rad/s is a ~5 deg/s rate error: measured 3.96 deg and NEES 2,324; the bounds
+    # (2.5 deg, 300) are far above what the state leaves, so the test fails if the error stops mattering
+    assert acc["attitude_rms_deg"] > 2.5 and acc["nees_mean"] > 300.0, acc
 
 
 def test_the_local_fields_dip_uncertainty_is_in_the_covariance():

@@ -44,15 +44,13 @@ FLOAT32_EPS = float(np.finfo(np.float32).eps)
 # `fusion run --estimator batch` on layout (a) against the original, keyframe attitudes (deg); why the
 # interp layout differs at all: test_fusion_run_on_the_magnetometer_in_sensor_combined. Measured when
 # written: hold 0; interp tilt RMS 0.16, heading RMS 0.03, max 0.21; interp cut back to the original
-# rate max 0.004. Since the gyro's random walk comes from the graph's evidence (fusion.estimators.bias_rw)
-# the two layouts also get different walks: 1e-3 on the original, the default on interp, whose 17-fold
-# magnetometer weight flattens the evidence: tilt 0.15, heading 0.14 deg RMS, max 0.35. The bounds sit
-# above those and far below what a wrong unit, axis or stamp gives (degrees to tens of degrees), and below
-# the 0.5 deg tilt / 1 deg heading RMS by which test_real_data lets this log's estimate differ from EKF2's.
+# rate max 0.004. The bounds sit above those and far below what a wrong unit, axis or stamp gives
+# (degrees to tens of degrees), and below the 0.5 deg tilt / 1 deg heading RMS by which test_real_data
+# lets this log's estimate differ from EKF2's.
 BOUND_RUN_HOLD_DEG = 1e-6
 BOUND_RUN_INTERP_TILT_RMS_DEG = 0.3
-BOUND_RUN_INTERP_HEADING_RMS_DEG = 0.25
-BOUND_RUN_INTERP_MAX_DEG = 0.5
+BOUND_RUN_INTERP_HEADING_RMS_DEG = 0.1
+BOUND_RUN_INTERP_MAX_DEG = 0.4
 BOUND_RUN_CUT_MAX_DEG = 0.02
 
 

@@ -330,8 +330,6 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         warns.append(f"{meas.source}: the log names no sensor profile we have ({what}): model numbers estimated from "
                      f"the data or defaults, each with its source under 'model' in the summary")
     no_gravity = not (ground and meas.accel_body_m_s2 is not None and config.gravity)
-    if gyro_name is None and nm is None and not no_gravity and not config.gyro_calibration:
-        config, rows = _evidence_rw(meas, config, rows)
     if gyro_name is None and nm is None and no_gravity:
         if not config.gyro_calibration:
             config, rows = _likelihood_rw(meas, config, rows)
@@ -361,24 +359,6 @@ def _likelihood_rw(meas: Measurements, config: EstimatorConfig, rows: list):
     src = (f"estimated from this log: the MEKF's innovation likelihood{over}, best of {note['candidates']} "
            f"candidates {note['grid_rad_s2_sqrt_hz'][0]:.0e}-{note['grid_rad_s2_sqrt_hz'][-1]:.0e}; {interval}")
     rows = [dataclasses.replace(r, value=rw, source=src) if r.name == "gyro_bias_random_walk" else r for r in rows]
-    return config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), rows
-
-
-def _evidence_rw(meas: Measurements, config: EstimatorConfig, rows: list):
-    """An unnamed gyro with gravity: its bias random walk by the graph's evidence (fusion.estimators.bias_rw),
-    the default kept where the log cannot tell them apart; the model row says which."""
-    from fusion.estimators.bias_rw import EVIDENCE_MAX_SPAN_S, evidence_bias_rw
-    rw, note = evidence_bias_rw(meas, config)
-    lo, hi = note["interval_rad_s2_sqrt_hz"]
-    over = f" over the log's first {EVIDENCE_MAX_SPAN_S:.0f} s" if note["span_s"] >= EVIDENCE_MAX_SPAN_S else ""
-    grid = note["grid_rad_s2_sqrt_hz"]
-    how = (f"the graph's evidence{over}, {note['candidates']} candidates {grid[0]:.0e}-{grid[-1]:.0e}: ~95 % "
-           f"interval {lo:.1e}-{hi:.1e}")
-    for r in rows:
-        if r.name == "gyro_bias_random_walk":
-            src = (f"{r.source}; kept: inside {how}" if note["kept_default"] else f"estimated from this log: {how}")
-            rows = [dataclasses.replace(x, value=rw, source=src) if x is r else x for x in rows]
-            break
     return config.replace(gyro_bias_rw_rad_s2_sqrt_hz=rw), rows
 
 
