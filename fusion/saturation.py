@@ -65,6 +65,11 @@ def clip_mask(omega_body_rad_s: np.ndarray, levels: Optional[np.ndarray]) -> np.
     return mask
 
 
+def axis_levels(levels: np.ndarray) -> np.ndarray:
+    """(3,) each axis's clip level for ``run_variances``: the larger side's (0 where the axis does not clip)."""
+    return np.max(np.nan_to_num(np.asarray(levels, dtype=float), nan=0.0), axis=1)
+
+
 def run_variances(mask: np.ndarray, dt_s: np.ndarray, level_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The clipped runs of one stretch of samples (``mask`` (n, 3), each sample held ``dt_s`` (n,)):
     (rows (m,), variances (m, 3) rad^2), one row per sample where a run ends on some axis, the variance

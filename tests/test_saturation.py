@@ -54,11 +54,12 @@ def test_the_clipped_runs_widen_the_rotation_factor_and_the_carried_samples(clip
     n = prob.counts["gyro_clipped_samples"]
     assert 0.03 * len(prob.omega) < n < 0.2 * len(prob.omega)
     assert any("clip level" in w for w in prob.warnings)
-    k = int(np.nonzero([prob.gyro_clipped[prob.kf_gyro_idx[j]:prob.kf_gyro_idx[j + 1]].any()
+    clipped = saturation.clip_mask(prob.omega, prob.gyro_clip_levels)
+    k = int(np.nonzero([clipped[prob.kf_gyro_idx[j]:prob.kf_gyro_idx[j + 1]].any()
                         for j in range(len(prob.kf_t_ns) - 1)])[0][0])
     i0, i1 = int(prob.kf_gyro_idx[k]), int(prob.kf_gyro_idx[k + 1])
-    rows, var = saturation.run_variances(prob.gyro_clipped[i0:i1], np.diff(prob.gyro_t_ns[i0:i1 + 1]) * 1e-9,
-                                         prob.gyro_clip_level_rad_s)
+    rows, var = saturation.run_variances(clipped[i0:i1], np.diff(prob.gyro_t_ns[i0:i1 + 1]) * 1e-9,
+                                         saturation.axis_levels(prob.gyro_clip_levels))
     # transported by rotations, the covariance keeps its trace (the runs' total variance)
     cov = clip_cov(prob, i0, i1, lambda r: np.repeat(np.eye(3)[None], len(r), axis=0))
     assert np.trace(cov) == pytest.approx(var.sum(), rel=1e-12)

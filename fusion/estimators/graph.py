@@ -254,7 +254,7 @@ class GraphBuilder:
         # the mean's error beyond the motion (factors/gravity.py); the samples' spread is motion, which the
         # velocity change models, and the white noise averages to ~0.002 m/s^2 over a window
         sigma = gravity.ACCEL_SIGMA_M_S2
-        if p.gyro_clipped is not None:       # the window's samples carried through clipped gyro samples
+        if p.gyro_clip_levels is not None:    # the window's samples carried through clipped gyro samples
             v = clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), t)
             if v is not None:
                 sigma = math.sqrt(sigma ** 2 + p.gravity_m_s2 ** 2 * float(np.mean(v)))
@@ -366,7 +366,7 @@ class GraphBuilder:
             self.last_to_end = (j, s1 - 1, to_end[-1])
         b_ref = p.b_ref_T[s0:s1]
         sig = magnetometer.effective_sigma_T(cfg.mag_sigma_T, b_ref, cfg.gyro_noise_density_rad_s_sqrt_hz, dts)
-        if j > 0 and p.gyro_clipped is not None:      # carried through clipped gyro samples (fusion.saturation)
+        if j > 0 and p.gyro_clip_levels is not None:  # carried through clipped gyro samples (fusion.saturation)
             v = clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), p.mag_t_ns[s0:s1])
             if v is not None:
                 sig = np.sqrt(sig ** 2 + np.sum(b_ref ** 2, axis=1) * v)

@@ -228,10 +228,11 @@ def estimate_mekf(meas: Measurements, config: EstimatorConfig, progress: Progres
 def clip_noise(prob) -> tuple[np.ndarray, np.ndarray]:
     """The clipped gyro runs of the whole log as the filter's extra process noise (fusion.saturation): (gyro
     sample indices where a run ends (m,), variances (m, 3) rad^2 about the body axes); empty without any."""
-    if prob.gyro_clipped is None:
+    if prob.gyro_clip_levels is None:
         return np.zeros(0, np.int64), np.zeros((0, 3))
     dt_s = np.diff(prob.gyro_t_ns) * 1e-9
-    rows, var = saturation.run_variances(prob.gyro_clipped[:-1], dt_s, prob.gyro_clip_level_rad_s)
+    mask = saturation.clip_mask(prob.omega[:-1], prob.gyro_clip_levels)
+    rows, var = saturation.run_variances(mask, dt_s, saturation.axis_levels(prob.gyro_clip_levels))
     return np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(var, dtype=float)
 
 

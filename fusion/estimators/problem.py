@@ -56,8 +56,7 @@ class Problem:
                                          # gyro samples i followed by a gap (i -> i+1 not integrated; the MEKF's too)
     mag_dip_deg: float | None = None     # dip measured against gravity (ground logs with an accelerometer)
     rest_intervals: frozenset = frozenset()  # intervals k -> k+1 at rest (factors/rest.py): zero-rotation factors
-    gyro_clipped: np.ndarray | None = None   # (N, 3) True where a gyro axis sits at its clip level (fusion.saturation)
-    gyro_clip_level_rad_s: np.ndarray | None = None   # (3,) each axis's clip level (the larger side; 0: none)
+    gyro_clip_levels: np.ndarray | None = None   # (3, 2) clip levels per axis and side (fusion.saturation.clip_levels)
 
     @property
     def n_keyframes(self) -> int:
@@ -182,33 +181,33 @@ def build_problem(meas: Measurements, config: EstimatorConfig) -> Problem:
 
 
 def _clipped_gyro(prob: Problem, source: str) -> None:
-    """The gyro samples at a clip level (``fusion.saturation``): recorded on the problem for the rotation
-    factors' and the filter's wider covariance there, counted and warned about."""
+    """The gyro's clip levels (``fusion.saturation``), found on the whole log: recorded on the problem (the rotation
+    factors' and the filter's wider covariance where a sample sits at one; a stream adopts them from its first
+    buffer), the samples at one counted and warned about."""
     levels = saturation.clip_levels(prob.omega)
     prob.counts["gyro_clipped_samples"] = 0
     if levels is None:
         return
-    mask = saturation.clip_mask(prob.omega, levels)
-    prob.gyro_clipped = mask
-    prob.gyro_clip_level_rad_s = np.max(np.nan_to_num(levels, nan=0.0), axis=1)
-    n = int(np.count_nonzero(mask.any(axis=1)))
+    prob.gyro_clip_levels = levels
+    n = int(np.count_nonzero(saturation.clip_mask(prob.omega, levels).any(axis=1)))
     prob.counts["gyro_clipped_samples"] = n
-    prob.warnings.append(f"{source}: {n} gyro samples ({100.0 * n / len(mask):.2g} %) at the sensor's clip level "
-                         f"({math.degrees(float(np.max(prob.gyro_clip_level_rad_s))):.4g} deg/s): the rotation "
-                         f"they miss is unknown, so the gyro's covariance widens there (sigma = the level x the "
-                         f"clipped time) and the magnetometer and gravity hold the attitude across them")
+    prob.warnings.append(f"{source}: {n} gyro samples ({100.0 * n / len(prob.omega):.2g} %) at the sensor's clip level "
+                         f"({math.degrees(float(np.nanmax(levels))):.4g} deg/s): the rotation they miss is unknown, so "
+                         f"the gyro's covariance widens there (sigma = the level x the clipped time) and the "
+                         f"magnetometer and gravity hold the attitude across them")
 
 
 def clip_runs(prob: Problem, i0: int, i1: int):
     """The clipped runs among gyro samples [i0, i1) (``fusion.saturation.run_variances``): (rows within the
     stretch, variances (m, 3) rad^2), or None when none is clipped."""
-    if prob.gyro_clipped is None:
+    levels = getattr(prob, "gyro_clip_levels", None)
+    if levels is None:
         return None
-    mask = prob.gyro_clipped[i0:i1]
+    mask = saturation.clip_mask(prob.omega[i0:i1], levels)
     if not mask.any():
         return None
     dt_s = np.diff(prob.gyro_t_ns[i0:i1 + 1]) * 1e-9
-    return saturation.run_variances(mask, dt_s, prob.gyro_clip_level_rad_s)
+    return saturation.run_variances(mask, dt_s, saturation.axis_levels(levels))
 
 
 def clip_cov(prob: Problem, i0: int, i1: int, dR_to_end) -> np.ndarray | None:
