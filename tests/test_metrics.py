@@ -91,6 +91,28 @@ def test_effective_samples_of_white_and_correlated_series():
     assert lo < 3.0 < hi and hi - lo < 0.3                  # ~1050 values: 3 +- 0.15
 
 
+def test_effective_samples_autocorrelation_is_the_linear_one(monkeypatch):
+    # the FFT is zero-padded to a power of two (a size pocketfft does directly: 2n = 720,000 fell back to
+    # Bluestein's algorithm, ~110 MiB of work buffers, the hour's peak RSS): the autocorrelation is still the
+    # linear one, np.correlate's, to round-off, for a length whose 2n is not a power of two
+    from fusion import metrics
+    rng = np.random.default_rng(5)
+    n = 2999
+    x = np.convolve(rng.standard_normal(n + 30), np.ones(30) / 30, mode="valid")[:n]
+    seen = {}
+    real_irfft = np.fft.irfft
+
+    def spy(f, size=None):
+        out = real_irfft(f, size)
+        seen["acf"] = out[:n] / out[0]
+        return out
+    monkeypatch.setattr(metrics.np.fft, "irfft", spy)
+    metrics.effective_samples(x)
+    y = x - x.mean()
+    direct = np.correlate(y, y, mode="full")[n - 1:]
+    np.testing.assert_allclose(seen["acf"], direct / direct[0], atol=1e-12)
+
+
 def test_chi2_band_is_scipy_stats_without_importing_it():
     # scipy.special's chdtri gives scipy.stats.chi2.ppf's numbers; scipy.stats' import cost 0.5 s of every run
     import subprocess
