@@ -113,6 +113,8 @@ class EstimatorConfig:
                                                                   # field's declination is not measurable): in the covariance
     dip_reference_sigma_rad: float = 0.0                          # ground, local field: how far its dip (measured against the
                                                                   # accelerometer) may be off: in the covariance across the field
+    reference_direction_sigma_rad: float = 0.0                    # orbit: how far the field model's direction may be off
+                                                                  # (setup_field.orbit_reference_direction): in the covariance
     rest_detection: bool = True                                   # ground logs with an accelerometer: zero-rotation
                                                                   # factors on still intervals (factors/rest.py)
     ref_field_T: Optional[tuple] = None                           # ned/enu: a constant local reference field (x, y, z in the
@@ -162,7 +164,7 @@ class EstimatorConfig:
             if self.frame == "eci":
                 raise ConfigError("ref_field_T: a constant local field applies to the ground frames 'ned' / 'enu', "
                                   "got frame 'eci' (in orbit the field is IGRF's along the orbit)")
-        for name in ("heading_reference_sigma_rad", "dip_reference_sigma_rad"):
+        for name in ("heading_reference_sigma_rad", "dip_reference_sigma_rad", "reference_direction_sigma_rad"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"{name}: expected a finite angle >= 0, got {v!r}")
@@ -200,10 +202,13 @@ def reference_field_cov_rad2(config: EstimatorConfig) -> np.ndarray:
     every epoch (fusion.estimators.setup, setup_field.local_field_rows): ``config.heading_reference_sigma_rad``^2
     about the vertical (its declination is not measurable) and ``config.dip_reference_sigma_rad``^2 about the
     horizontal axis across the field (its dip, measured against the accelerometer, carries the accelerometer's
-    residual bias; the field factors turn the tilt with it). Zero in orbit or without them."""
+    residual bias; the field factors turn the tilt with it). In orbit ``config.reference_direction_sigma_rad``^2 / 3
+    about each axis: the field model's direction error, across a field whose direction turns along the orbit
+    (the same trace as sigma^2 / 2 about the two axes across the field). Zero without them."""
     uu = np.zeros((3, 3))
     if config.frame == "eci":
-        return uu
+        sig_dir = float(getattr(config, "reference_direction_sigma_rad", 0.0) or 0.0)
+        return np.eye(3) * sig_dir**2 / 3.0
     sig = float(getattr(config, "heading_reference_sigma_rad", 0.0) or 0.0)
     sig_dip = float(getattr(config, "dip_reference_sigma_rad", 0.0) or 0.0)
     uu[2, 2] = sig**2                   # z is the vertical in ned and enu

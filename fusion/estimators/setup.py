@@ -30,7 +30,8 @@ from fusion.estimators import noise_id
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.model_number import ModelNumber
 from fusion.estimators.setup_field import (field_departs_from_igrf, gravity_window_sigma_rad, local_field_rows,
-                                           model_field, profile_mag_sigma, widen_heading_reference)
+                                           model_field, orbit_reference_direction, profile_mag_sigma,
+                                           widen_heading_reference)
 from fusion.types import Measurements
 
 # the defaults of a sensor we do not know, where the log is too short to tell (each printed as "default")
@@ -300,6 +301,8 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
                                 f"{per_kf:.0f} samples per keyframe"))
         if use_local and options.declination_deg is None and err > 0.0:
             widen_heading_reference(rows, over, ref_field, err)
+        if frame == "eci" and err > 0.0:
+            warns += orbit_reference_direction(meas, rows, over, b_model, err)
     # --- gravity direction (ground logs with an accelerometer)
     if ground and meas.accel_body_m_s2 is not None and over.get("gravity", True):
         grow, gsig = _gravity_sigma(meas, base, kf_dt, gyro_name is None)

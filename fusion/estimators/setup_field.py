@@ -38,6 +38,38 @@ def widen_heading_reference(rows: list, over: dict, ref_field, err_T: float) -> 
                                   f"vertical)")
 
 
+def orbit_reference_direction(meas: Measurements, rows: list, over: dict, b_model_T: np.ndarray, err_T: float) -> list:
+    """In orbit, a field that departs from IGRF-14 along the orbit beyond the white noise (``err_T``: the spread of
+    |B| - |B_ref| about the log's median ratio, noise_id.field_model_error_T; another field model, a residual
+    disturbance) also turns the reference DIRECTION, which no sensor here measures. An error dB, isotropic, has 1/3
+    of its variance along B (what the magnitude sees) and 2/3 across it, so its angle's sigma is sqrt(2) |dB| / |B|.
+    |dB| is the spread and, when the field departs non-uniformly (``err_T`` > 0), the median ratio's departure
+    beyond what a magnetometer's scale error explains (``FIELD_DEPARTURE_FRACTION``): a field model off by 15 % in
+    magnitude is off in direction too. Slowly varying along the orbit, the error is common to many keyframes and
+    no averaging takes it out: it goes into the attitude covariance (``reference_direction_sigma_rad``,
+    base.reference_field_cov_rad2) beside the keyframes' independent sigmas. Returns the warnings. Measured on a
+    Basilisk log with its centred-dipole field (20 min, seed 3; 10.1 deg from IGRF-14's direction on average, |B|
+    15.6 % below it): isam2 12.2 deg RMS, where the covariance had claimed 0.3-0.5 deg (NEES 4,194)."""
+    finite = np.all(np.isfinite(meas.b_body_T), axis=1)
+    b = float(np.median(np.linalg.norm(b_model_T, axis=1))) if len(b_model_T) else 0.0
+    if not b > 0 or not finite.any():
+        return []
+    ratio = float(np.median(np.linalg.norm(meas.b_body_T[finite], axis=1))) / b
+    excess_T = max(abs(ratio - 1.0) - FIELD_DEPARTURE_FRACTION, 0.0) * b
+    d_T = math.hypot(err_T, excess_T)
+    sig = math.sqrt(2.0) * d_T / b
+    over["reference_direction_sigma_rad"] = sig
+    scale = (f"; its median is {100.0 * (ratio - 1.0):+.1f} % off IGRF's, {excess_T * 1e9:.0f} nT beyond a "
+             f"magnetometer's scale error ({100 * FIELD_DEPARTURE_FRACTION:.0f} %)" if excess_T > 0 else "")
+    rows.append(ModelNumber("reference_direction_sigma", math.degrees(sig), "deg",
+                            f"estimated from this log: |B| departs from IGRF-14's along the orbit by {err_T * 1e9:.0f} "
+                            f"nT beyond the white noise{scale}; as much across the field turns its direction by this "
+                            f"(not measurable: added to the attitude covariance)"))
+    return [f"{meas.source}: the magnetometer's |B| departs from IGRF-14's along the orbit by {err_T * 1e9:.0f} nT beyond "
+            f"its noise{scale}: the field it measured is not IGRF-14 (another field model or a disturbance); the "
+            f"attitude covariance includes {math.degrees(sig):.2g} deg for the reference direction's error"]
+
+
 def profile_mag_sigma(mp) -> float:
     """A magnetometer profile's per-sample sigma (T): white noise and its LSB's quantisation."""
     return max(math.sqrt(mp.noise_sigma_T**2 + (mp.lsb_T**2 / 12.0 if mp.quantize else 0.0)), 1e-9)
