@@ -126,12 +126,14 @@ def test_the_local_fields_dip_uncertainty_is_in_the_covariance():
     b = np.asarray(cfg.ref_field_T)
     across = np.array([-b[1], b[0], 0.0]) / math.hypot(b[0], b[1])
     P_without = P - cfg.dip_reference_sigma_rad ** 2 * np.outer(across, across)
-    # without the term the 0.37 deg error across the field is ~10 of its sigmas (NEES 138 measured): 30 keeps
-    # the test failing if the term stopped being needed
-    assert float(np.mean(nees(e, P_without))) > 30.0
-    # with it: 10.2 measured, 3 if consistent; the rest is mostly the heading, ~2.6x its sigma (likely the
-    # 0.5 uT hard-iron residual the model lacks; not verified); 15 leaves 1.5x
-    assert float(np.mean(nees(e, P))) < 15.0
+    # consistent with it: NEES 1.5 measured (3 if consistent), the attitude 0.22 deg RMS. When the magnetometer's
+    # noise was read from plain differences (1,057 nT: the rotation inside the windows taken for noise) the
+    # field factors were 3.5x too confident in white noise and 0 in model error, the tilt sigma fell to ~0.03
+    # deg and without the term the 0.37 deg error across the field was NEES 138; carried by the gyro the noise
+    # reads 299 nT and the field model error 454 nT (shared by a keyframe), which holds the tilt's sigma above
+    # the dip's error (NEES 2.0 without the term). 5 leaves 3x
+    assert float(np.mean(nees(e, P))) < 5.0
+    assert float(np.mean(nees(e, P))) <= float(np.mean(nees(e, P_without)))
 
 
 def test_the_mekf_check_says_it_has_no_calibration_state(fast_log):

@@ -53,6 +53,25 @@ def test_gyro_density_in_motion_with_and_without_a_low_pass(tau_lp_s):
         assert per_sample < 0.5 * nd                   # what a per-sample std would have claimed
 
 
+def test_a_slow_magnetometers_noise_is_read_with_the_gyros_turn_taken_out():
+    # at 1 Hz the 8-sample window lasts 8 s and the tumble (a few deg/s) turns the body-frame field by tens of
+    # degrees inside it; against the previous sample carried by the gyro only the noise is left (the unknown
+    # bias turns it by < 0.1 deg a step: ~60 nT on 40 uT, in quadrature). Measured: 352 nT plain, 203.6 carried,
+    # for the sensor's 201.7 (200 nT white and the 0.092 uT LSB's quantisation); 5 % bounds the estimator's own
+    # scatter at 1,800 samples (the white-noise test's 1.5 % at 100,000) and the bias's quadrature share
+    m = simulate("orbit", duration_s=1800.0, seed=2, gyro_profile="mems-nodlpf", mag_rate_hz=1.0, anonymous=True)
+    mp = get_mag_profile("hmc5883l")
+    true = math.sqrt(mp.noise_sigma_T**2 + mp.lsb_T**2 / 12.0)
+    ok = np.all(np.isfinite(m.b_body_T), axis=1)
+    carry = noise_id.carried_steps(m.gyro_t_ns, m.omega_body_rad_s, m.mag_t_ns[ok])
+    carried = noise_id.white_noise(m.mag_t_ns[ok], m.b_body_T[ok], correlated=False, carry=carry).value
+    plain = noise_id.white_noise(m.mag_t_ns[ok], m.b_body_T[ok], correlated=False).value
+    assert carried == pytest.approx(true, rel=0.05)
+    assert plain > 1.4 * true                       # the control: the turn read as noise
+    row = next(r for r in resolve(m, RunOptions()).model if r.name == "mag_white_noise")
+    assert row.value == pytest.approx(carried * 1e9, rel=1e-9)
+
+
 def test_noise_estimates_are_unbiased_on_white_noise():
     # Pure white noise, long enough that the estimators' own scatter is ~0.3 % (a gyro: 3000 s at 100 Hz,
     # ~3700 blocks; a magnetometer: 2000 s at 10 Hz, its 8-sample windows): within 1.5 %. The quiet pool

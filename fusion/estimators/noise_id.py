@@ -66,14 +66,37 @@ class NoiseEstimate:
     windows: int
 
 
-def _window_stats(x: np.ndarray, n_win: int):
-    """Per window of n_win first differences: their variance (mean over axes)."""
+def _window_stats(x: np.ndarray, n_win: int, carry: np.ndarray | None = None):
+    """Per window of n_win first differences: their variance (mean over axes). ``carry`` (n-1, 3, 3): the
+    rotation of each step (``carried_steps``); then a window's variance is the smaller of the plain and the
+    carried differences' (module docstring of ``white_noise``)."""
     d = np.diff(x, axis=0)
-    d = d[np.all(np.isfinite(d), axis=1)]
+    if carry is not None:
+        dc = x[1:] - np.einsum("nji,nj->ni", carry, x[:-1])
+        ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(dc), axis=1)
+        a, b = _window_stats_of(d[ok], n_win), _window_stats_of(dc[ok], n_win)
+        return None if a is None else np.minimum(a, b)
+    return _window_stats_of(d[np.all(np.isfinite(d), axis=1)], n_win)
+
+
+def carried_steps(gyro_t_ns: np.ndarray, omega_body_rad_s: np.ndarray, t_ns: np.ndarray) -> np.ndarray | None:
+    """(n-1, 3, 3) DeltaR of the body from sample k to k+1 of the stamps ``t_ns`` by the gyro as measured (no
+    bias known yet): a fixed reference vector reads DeltaR^T b_k at k+1. None without gyro samples around them."""
+    from fusion.estimators.rotations import partial_rotations
+    ok = np.all(np.isfinite(omega_body_rad_s), axis=1)
+    gt, w = np.asarray(gyro_t_ns)[ok], np.asarray(omega_body_rad_s, dtype=float)[ok]
+    if len(gt) < 2 or len(t_ns) < 2:
+        return None
+    R = partial_rotations(w, gt, int(gt[-1]), np.clip(np.asarray(t_ns), gt[0], gt[-1]), np.zeros(3))
+    return np.einsum("nji,njk->nik", R[:-1], R[1:])                # R_k^T R_k+1
+
+
+def _window_stats_of(d: np.ndarray, n_win: int):
+    """Per window of n_win rows of the differences ``d``: their variance about the window's mean (mean over axes)."""
     k = len(d) // n_win
     if k < 1:
         return None
-    D = d[:k * n_win].reshape(k, n_win, x.shape[1])
+    D = d[:k * n_win].reshape(k, n_win, d.shape[1])
     D = D - D.mean(axis=1, keepdims=True)
     return np.mean(D**2, axis=(1, 2))
 
@@ -128,10 +151,21 @@ def quiet_consistency(statistic: str, n_win: int = 0) -> float:
     raise ValueError(f"quiet_consistency: expected 'hadamard' or 'windows', got {statistic!r}")
 
 
-def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEstimate | None:
+def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool, carry: np.ndarray | None = None
+                ) -> NoiseEstimate | None:
     """Per-sample white noise (``correlated=False``: first differences of the quietest 0.5 s windows) or the
     long-run noise density (``correlated=True``, units of x times sqrt(s)) of a 3-axis series. None when the
     log is too short or constant (quantised to zero differences).
+
+    A body-frame vector (the magnetometer's field) also changes as the body turns: each window's differences
+    lose their mean (a steady turn), not a turn that changes inside the window. With ``carry`` (the gyro's
+    rotation of each step, ``carried_steps``) each window also gets the differences against the previous
+    sample carried by the gyro, and its variance is the smaller of the two: the carried ones for a turning
+    body, the plain ones where the gyro's unknown bias would turn a still one. Both are noise plus a
+    nonnegative excess, so the smaller is the closer bound; on white noise they are the same numbers. Measured
+    on a Basilisk orbit with its magnetometer at 1 Hz (120 nT; the window is then 8 s, a tumble turns the
+    field by 25-40 deg inside it): 188.5 nT plain (NEES 1.83: a covariance too large), 118.1 nT with it (NEES
+    2.66, inside its band).
 
     The density is the Hadamard variance at tau = HADAMARD_TAU_S: with m_k the means over consecutive
     tau-long runs, (m_k+2 - 2 m_k+1 + m_k)^2 / 6 = nd^2 / tau for noise that is white at tau, whatever
@@ -145,7 +179,7 @@ def white_noise(t_ns: np.ndarray, x: np.ndarray, *, correlated: bool) -> NoiseEs
     dt_s = float(np.median(np.diff(t_ns))) * 1e-9
     if not correlated:
         n_win = max(MIN_WINDOW_SAMPLES, int(round(WINDOW_S / dt_s)))
-        var = _window_stats(x, n_win)
+        var = _window_stats(x, n_win, carry)
         if var is None:
             return None
         quiet = _quiet_pool(var)

@@ -272,7 +272,9 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
             white, white_src = profile_mag_sigma(mp_named), (f"noise file {options.noise_file}" if nm is not None
                                                               else f"profile {mag_name}")
         else:
-            est_m = noise_id.white_noise(meas.mag_t_ns[finite], meas.b_body_T[finite], correlated=False)
+            est_m = noise_id.white_noise(meas.mag_t_ns[finite], meas.b_body_T[finite], correlated=False,
+                                         carry=noise_id.carried_steps(meas.gyro_t_ns, meas.omega_body_rad_s,
+                                                                      meas.mag_t_ns[finite]))
             white = est_m.value if est_m is not None else 0.0
             white_src = f"estimated from this log ({est_m.method}, {est_m.windows} windows)" if est_m is not None else (
                 f"default: {UNKNOWN_MAG_SIGMA_T * 1e9:.0f} nT (too few samples to estimate it: {int(finite.sum())} of "
