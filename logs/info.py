@@ -28,7 +28,7 @@ from fusion.types import Orbit
 from . import schemas as S
 from .cdr import FAST_SCHEMAS, decode
 from .checks import (GYRO_P99_MAX_RAD_S, MAG_EARTH_T, MAG_GATE_T, earth_field_text, guess_mag_unit, gyro_p99_rad_s,
-                     mag_median_T, orbit_field_scale, valid_rows)
+                     mag_median_T, orbit_field_scale, saturation, valid_rows)
 from .mcap_scan import damage_warning
 from .mcap_walk import scan_mcap
 from .payloads import Payloads
@@ -178,7 +178,8 @@ def log_info(path) -> dict:
         if roles[role] is None and role != "gnss":
             arg = "imu_topic" if role == "gyro" else "mag_topic"
             warnings.append(f"no {role} topic found: read_log needs one (or {arg}=)")
-    units: dict = {"mag_median_T": None, "mag_median_uT": None, "gyro_p99_rad_s": None, "gyro_median_rad_s": None}
+    units: dict = {"mag_median_T": None, "mag_median_uT": None, "gyro_p99_rad_s": None, "gyro_median_rad_s": None,
+                   "gyro_saturated": None, "gyro_saturation_level_rad_s": None}
     mag_topic = roles["mag"]
     if mag_topic in decoded and "magnetic_field" in decoded[mag_topic]:
         median = mag_median_T(decoded[mag_topic]["magnetic_field"])
@@ -197,6 +198,12 @@ def log_info(path) -> dict:
         if ok.any():
             units["gyro_median_rad_s"] = float(np.median(np.linalg.norm(omega[ok], axis=1)))
         warnings.extend(gyro_units_warnings(gyro_topic, omega))
+        n_sat, level = saturation(omega)
+        units["gyro_saturated"], units["gyro_saturation_level_rad_s"] = n_sat, level
+        if n_sat:
+            warnings.append(f"topic {gyro_topic!r}: {n_sat} samples ({100.0 * n_sat / len(omega):.2g} %) at a clip "
+                            f"level ({math.degrees(level):.4g} deg/s): the gyro saturated there (fusion run widens "
+                            f"its covariance across them)")
     firsts = [e["first_stamp_ns"] for e in topics.values() if e["first_stamp_ns"] is not None]
     lasts = [e["last_stamp_ns"] for e in topics.values() if e["last_stamp_ns"] is not None]
     start, end = (min(firsts), max(lasts)) if firsts else (None, None)

@@ -106,3 +106,16 @@ def test_the_filter_loops_agree_with_a_clipping_gyro():
     sig = np.sqrt(np.einsum("nii->ni", B))
     assert np.max(np.abs(A - B) / (sig[:, :, None] * sig[:, None, :])) < 1e-9
     assert np.degrees(sig.max()) > 10.0            # the swings widened it (the white noise alone: < 2 deg)
+
+
+def test_fusion_info_reports_the_clipped_samples(tmp_path):
+    # the reader's rule (fusion.saturation) in `fusion info`: the count, the level and a warning, before a run
+    from fusion.cli import main
+    from logs import log_info
+    path = tmp_path / "clip.mcap"
+    assert main(["simulate", "--scenario", "handheld", "--duration", "40", "--seed", "2", "--gyro", "mpu6050",
+                 "-o", str(path)]) == 0
+    info = log_info(path)
+    u = info["units"]
+    assert u["gyro_saturated"] > 100 and np.degrees(u["gyro_saturation_level_rad_s"]) == pytest.approx(250.1, abs=0.1)
+    assert any("at a clip level" in w for w in info["warnings"])
