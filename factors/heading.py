@@ -49,3 +49,21 @@ def heading_factor(key_R: int, m_body_T, roll_rad: float, pitch_rad: float, decl
     psi = tilt_compensated_heading_rad(m_body_T, roll_rad, pitch_rad) + declination_rad
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma_rad), [key_R],
                               partial(_heading_error, psi))
+
+
+def keyframe_heading_factor(key_R: int, moved_T: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray,
+                            f_body_m_s2: np.ndarray):
+    """One thesis compass heading per keyframe (``mag_model='heading'``): the mean of its magnetometer samples
+    (already in the keyframe's body frame), tilt from the specific force ``f_body_m_s2`` around it, declination
+    from the reference field (ned); None without a finite specific force."""
+    f = np.asarray(f_body_m_s2, dtype=float)
+    if not np.all(np.isfinite(f)):
+        return None
+    roll = math.atan2(-f[1], -f[2])
+    pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
+    b_ned = np.asarray(b_ref_T, dtype=float).mean(axis=0)
+    decl = math.atan2(b_ned[1], b_ned[0])
+    b_h = math.hypot(b_ned[0], b_ned[1])
+    # per-sample direction noise across the horizontal field, averaged over the n samples
+    sigma_rad = float(np.sqrt(np.mean(np.asarray(sig_T) ** 2) / len(moved_T))) / b_h
+    return heading_factor(key_R, np.asarray(moved_T).mean(axis=0), roll, pitch, decl, sigma_rad)

@@ -70,3 +70,12 @@ def mag_heading_factor(key_R: int, m_body: np.ndarray, b_ref: np.ndarray, frame:
     psi_ref = heading_of_rad(np.asarray(b_ref, dtype=float), frame)
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_rad)), [key_R],
                               partial(_mag_heading_error, np.asarray(m_body, dtype=float), psi_ref, frame))
+
+
+def keyframe_yaw_factor(key_R: int, moved_T: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray, frame: str):
+    """``mag_model='yaw'``: one heading factor per keyframe from the mean of its samples (already in the
+    keyframe's body frame), projected with the ESTIMATED attitude; the tilt is left to the gravity factors."""
+    b_ref = np.asarray(b_ref_T, dtype=float).mean(axis=0)
+    b_h = math.hypot(b_ref[0], b_ref[1])
+    sigma_rad = float(np.sqrt(np.mean(np.asarray(sig_T) ** 2) / len(moved_T))) / b_h
+    return mag_heading_factor(key_R, np.asarray(moved_T).mean(axis=0), b_ref, frame, sigma_rad)

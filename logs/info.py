@@ -179,7 +179,7 @@ def log_info(path) -> dict:
             arg = "imu_topic" if role == "gyro" else "mag_topic"
             warnings.append(f"no {role} topic found: read_log needs one (or {arg}=)")
     units: dict = {"mag_median_T": None, "mag_median_uT": None, "gyro_p99_rad_s": None, "gyro_median_rad_s": None,
-                   "gyro_saturated": None, "gyro_saturation_level_rad_s": None}
+                   "gyro_saturated_count": None, "gyro_saturation_level_rad_s": None}
     mag_topic = roles["mag"]
     if mag_topic in decoded and "magnetic_field" in decoded[mag_topic]:
         median = mag_median_T(decoded[mag_topic]["magnetic_field"])
@@ -199,7 +199,7 @@ def log_info(path) -> dict:
             units["gyro_median_rad_s"] = float(np.median(np.linalg.norm(omega[ok], axis=1)))
         warnings.extend(gyro_units_warnings(gyro_topic, omega))
         n_sat, level = saturation(omega)
-        units["gyro_saturated"], units["gyro_saturation_level_rad_s"] = n_sat, level
+        units["gyro_saturated_count"], units["gyro_saturation_level_rad_s"] = n_sat, level
         if n_sat:
             warnings.append(f"topic {gyro_topic!r}: {n_sat} samples ({100.0 * n_sat / len(omega):.2g} %) at a clip "
                             f"level ({math.degrees(level):.4g} deg/s): the gyro saturated there (fusion run widens "

@@ -62,7 +62,7 @@ def test_info_json_and_units(orbit_log, capsys):
     info = json.loads(out)
     # every number in the JSON carries its unit in its key (STYLE H2), or is a count
     unit_suffixes = ("_ns", "_s", "_hz", "_bytes", "_T", "_uT", "_rad_s")
-    counts = {"count", "gaps", "duplicate_stamps", "nan_count"}
+    counts = {"count", "gaps", "duplicate_stamps", "nan_count", "gyro_saturated_count"}
 
     def numeric_keys(obj, key=""):
         if isinstance(obj, dict):

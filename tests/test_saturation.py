@@ -7,7 +7,8 @@ from fusion import saturation
 from fusion.api import estimate
 from fusion.estimators.mekf import run_mekf
 from fusion.estimators.mekf_config import MEKFConfig
-from fusion.estimators.problem import build_problem, clip_cov, clip_var_after
+from fusion.estimators.clipped import clip_cov, clip_var_after
+from fusion.estimators.problem import build_problem
 from fusion.estimators.setup import RunOptions, resolve
 from fusion.frames import quat_wxyz_to_rotation
 from fusion.simulate import simulate
@@ -117,5 +118,5 @@ def test_fusion_info_reports_the_clipped_samples(tmp_path):
                  "-o", str(path)]) == 0
     info = log_info(path)
     u = info["units"]
-    assert u["gyro_saturated"] > 100 and np.degrees(u["gyro_saturation_level_rad_s"]) == pytest.approx(250.1, abs=0.1)
+    assert u["gyro_saturated_count"] > 100 and np.degrees(u["gyro_saturation_level_rad_s"]) == pytest.approx(250.1, abs=0.1)
     assert any("at a clip level" in w for w in info["warnings"])

@@ -54,11 +54,11 @@ from factors import mag_time_offset as mto
 from factors.gyro_calibration import C
 from fusion import frames
 from fusion.constants import REST_RATE_RAD_S, REST_SPREAD_M_S2
-from fusion.estimators import gates, gravity_windows, rotations
+from fusion.estimators import clipped, gates, gravity_windows, rotations
 from fusion.estimators.alignment import Alignment, align
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.calib_point import calibration_prior_sigmas
-from fusion.estimators.problem import Problem, clip_cov, clip_var_after
+from fusion.estimators.problem import Problem
 from fusion.types import Estimate
 
 
@@ -139,18 +139,6 @@ class GraphBuilder:
         al = self.resets.get(k)
         return None if al is None else gtsam.Rot3(al.R_ref_body0)
 
-    def _clip_cov(self, k: int, t: np.ndarray, w: np.ndarray, bias_hat: np.ndarray):
-        """The covariance the interval's clipped gyro samples add to its rotation (problem.clip_cov), or None."""
-        p = self.prob
-        i0, i1 = int(p.kf_gyro_idx[k]), int(p.kf_gyro_idx[k + 1])
-        t_end = int(p.gyro_t_ns[i1])
-
-        def to_end(rows):
-            q = np.append(p.gyro_t_ns[i0 + rows + 1], t_end)
-            dR = rotations.partial_rotations(self._carry_rates(w), t, t_end, q, bias_hat)
-            return np.einsum("nji,jk->nik", dR[:-1], dR[-1])            # DeltaR(after row -> end)
-        return clip_cov(p, i0, i1, to_end)
-
     def _gap_interval(self, k: int, bias_hat: np.ndarray):
         """Interval k -> k+1 spans a gyro gap: no rotation factor at all (nothing measured the motion);
         R(k+1) gets a fresh alignment's prior; the bias random walk spans the gap."""
@@ -173,7 +161,7 @@ class GraphBuilder:
             return self._gap_interval(k, bias_hat)
         t, w, dt_s = self._interval_gyro(k)
         graph = gtsam.NonlinearFactorGraph()
-        extra = self._clip_cov(k, t, w, bias_hat)
+        extra = clipped.interval_clip_cov(p, k, t, self._carry_rates(w), bias_hat)
         if cfg.gyro_calibration:                # scale / cross-axis state C(0): the calibration factor instead
             cp = gc.preintegrate(w, dt_s, bias_hat, cfg.gyro_noise_density_rad_s_sqrt_hz, self.calib_hat)
             if extra is not None:
@@ -255,7 +243,7 @@ class GraphBuilder:
         # velocity change models, and the white noise averages to ~0.002 m/s^2 over a window
         sigma = gravity.ACCEL_SIGMA_M_S2
         if p.gyro_clip_levels is not None:    # the window's samples carried through clipped gyro samples
-            v = clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), t)
+            v = clipped.clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), t)
             if v is not None:
                 sigma = math.sqrt(sigma ** 2 + p.gravity_m_s2 ** 2 * float(np.mean(v)))
         graph.add(gravity.velocity_gravity_factor(R(j), V(j - 1), V(j), f, self.up_ref, p.gravity_m_s2, T, sigma))
@@ -367,7 +355,7 @@ class GraphBuilder:
         b_ref = p.b_ref_T[s0:s1]
         sig = magnetometer.effective_sigma_T(cfg.mag_sigma_T, b_ref, cfg.gyro_noise_density_rad_s_sqrt_hz, dts)
         if j > 0 and p.gyro_clip_levels is not None:  # carried through clipped gyro samples (fusion.saturation)
-            v = clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), p.mag_t_ns[s0:s1])
+            v = clipped.clip_var_after(p, int(p.kf_gyro_idx[j - 1]), int(p.kf_gyro_idx[j]), p.mag_t_ns[s0:s1])
             if v is not None:
                 sig = np.sqrt(sig ** 2 + np.sum(b_ref ** 2, axis=1) * v)
         if cfg.mag_dip_gate_deg > 0 and j > 0:
@@ -391,10 +379,14 @@ class GraphBuilder:
             to_end = None if to_end is None else to_end[keep]
             carried = None if carried is None else tuple(x[keep] for x in carried)
         if cfg.mag_model == "heading":
-            self._add_heading_factor(graph, j, moved, sig, b_ref)
+            i = p.kf_gyro_idx[j]                # the thesis compass: tilt from the accelerometer around t_j
+            f_body = np.nanmean(p.accel[max(i - 10, 0):i + 1], axis=0)
+            f = heading.keyframe_heading_factor(R(j), moved, sig, b_ref, f_body)
+            if f is not None:
+                graph.add(f)
             return
         if cfg.mag_model == "yaw":
-            self._add_yaw_factor(graph, j, moved, sig, b_ref)
+            graph.add(mag_heading.keyframe_yaw_factor(R(j), moved, sig, b_ref, cfg.frame))
             return
         if cfg.hard_iron:
             for i, (m, bref, s) in enumerate(zip(moved, b_ref, sig)):
@@ -410,32 +402,6 @@ class GraphBuilder:
         else:
             for f in magnetometer.field_factors(R(j), moved, b_ref, sig, cfg.mag_huber_k):
                 graph.add(f)
-
-    def _add_yaw_factor(self, graph, j: int, moved: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray) -> None:
-        """``mag_model='yaw'``: one heading factor per keyframe from the mean of its samples (already in
-        keyframe j's body frame), projected with the ESTIMATED attitude (factors/mag_heading.py); the tilt
-        is left to the gravity factors."""
-        b_ref = b_ref_T.mean(axis=0)
-        b_h = math.hypot(b_ref[0], b_ref[1])
-        sigma_rad = float(np.sqrt(np.mean(sig_T**2) / len(moved))) / b_h
-        graph.add(mag_heading.mag_heading_factor(R(j), moved.mean(axis=0), b_ref, self.config.frame, sigma_rad))
-
-    def _add_heading_factor(self, graph, j: int, moved: np.ndarray, sig_T: np.ndarray, b_ref_T: np.ndarray) -> None:
-        """One thesis compass heading per keyframe: the mean of its samples (already in keyframe j's
-        body frame), tilt from the accelerometer around t_j, declination from the IGRF reference."""
-        p = self.prob
-        i = p.kf_gyro_idx[j]
-        f = np.nanmean(p.accel[max(i - 10, 0):i + 1], axis=0)      # specific force, body, m/s^2
-        if not np.all(np.isfinite(f)):
-            return
-        roll = math.atan2(-f[1], -f[2])
-        pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
-        b_ned = b_ref_T.mean(axis=0)
-        decl = math.atan2(b_ned[1], b_ned[0])
-        b_h = math.hypot(b_ned[0], b_ned[1])
-        # per-sample direction noise across the horizontal field, averaged over the n samples
-        sigma_rad = float(np.sqrt(np.mean(sig_T**2) / len(moved))) / b_h
-        graph.add(heading.heading_factor(R(j), moved.mean(axis=0), roll, pitch, decl, sigma_rad))
 
 
 def prior_graph(prob: Problem, builder: GraphBuilder, al: Alignment) -> gtsam.NonlinearFactorGraph:

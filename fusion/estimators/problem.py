@@ -26,9 +26,8 @@ from fusion.estimators import stillness
 from fusion import field
 from fusion.constants import G0_M_S2
 from fusion.gaps import gap_threshold_s
-from fusion import saturation
 from fusion.errors import EstimationError
-from fusion.estimators import gates
+from fusion.estimators import clipped, gates
 from fusion.estimators.base import EstimatorConfig
 from fusion.types import Measurements
 
@@ -173,67 +172,11 @@ def build_problem(meas: Measurements, config: EstimatorConfig) -> Problem:
                    mag_kf, slices, counts, accel_all, g, warnings, None if dip is None else dip[0])
     prob.gap_intervals = gap_intervals
     prob.gap_gyro_idx = gap_at.astype(np.int64)
-    _clipped_gyro(prob, meas.source or "measurements")
+    clipped.record_clip_levels(prob, meas.source or "measurements")
     if config.rest_detection and accel_all is not None and config.frame in ("ned", "enu"):
         prob.rest_intervals = rest_intervals(prob, config, gap_intervals)
         counts["rest_intervals"] = len(prob.rest_intervals)
     return prob
-
-
-def _clipped_gyro(prob: Problem, source: str) -> None:
-    """The gyro's clip levels (``fusion.saturation``), found on the whole log: recorded on the problem (the rotation
-    factors' and the filter's wider covariance where a sample sits at one; a stream adopts them from its first
-    buffer), the samples at one counted and warned about."""
-    levels = saturation.clip_levels(prob.omega)
-    prob.counts["gyro_clipped_samples"] = 0
-    if levels is None:
-        return
-    prob.gyro_clip_levels = levels
-    n = int(np.count_nonzero(saturation.clip_mask(prob.omega, levels).any(axis=1)))
-    prob.counts["gyro_clipped_samples"] = n
-    prob.warnings.append(f"{source}: {n} gyro samples ({100.0 * n / len(prob.omega):.2g} %) at the sensor's clip level "
-                         f"({math.degrees(float(np.nanmax(levels))):.4g} deg/s): the rotation they miss is unknown, so "
-                         f"the gyro's covariance widens there (sigma = the level x the clipped time) and the "
-                         f"magnetometer and gravity hold the attitude across them")
-
-
-def clip_runs(prob: Problem, i0: int, i1: int):
-    """The clipped runs among gyro samples [i0, i1) (``fusion.saturation.run_variances``): (rows within the
-    stretch, variances (m, 3) rad^2), or None when none is clipped."""
-    levels = getattr(prob, "gyro_clip_levels", None)
-    if levels is None:
-        return None
-    mask = saturation.clip_mask(prob.omega[i0:i1], levels)
-    if not mask.any():
-        return None
-    dt_s = np.diff(prob.gyro_t_ns[i0:i1 + 1]) * 1e-9
-    return saturation.run_variances(mask, dt_s, saturation.axis_levels(levels))
-
-
-def clip_cov(prob: Problem, i0: int, i1: int, dR_to_end) -> np.ndarray | None:
-    """The covariance (3x3, rad^2, body axes at the end of gyro samples [i0, i1)) the clipped runs among
-    those samples add to their preintegrated rotation, or None when none is clipped. ``dR_to_end(rows)``:
-    the rotations (m, 3, 3) from just after each of those samples (index within the stretch) to the
-    stretch's end, which carry each run's error into the end's body axes (fusion.saturation)."""
-    runs = clip_runs(prob, i0, i1)
-    if runs is None:
-        return None
-    rows, var = runs
-    A = dR_to_end(rows)                                  # R(after row -> end); error e_end = A^T e_row
-    return np.einsum("nji,nj,njk->ik", A, var, A)
-
-
-def clip_var_after(prob: Problem, i0: int, i1: int, t_ns: np.ndarray) -> np.ndarray | None:
-    """For samples at ``t_ns`` carried with the gyro to the end of samples [i0, i1) (magnetometer samples and
-    the accelerometer's window into a keyframe's body frame): the angle variance (rad^2, summed over the axes:
-    isotropic and on the safe side) of the clipped runs that end after each of them, or None without any."""
-    runs = clip_runs(prob, i0, i1)
-    if runs is None:
-        return None
-    rows, var = runs
-    t_after = prob.gyro_t_ns[i0 + rows + 1]
-    tail = np.concatenate([np.cumsum(var.sum(axis=1)[::-1])[::-1], [0.0]])
-    return tail[np.searchsorted(t_after, np.asarray(t_ns), side="right")]
 
 
 def rest_intervals(prob: Problem, config: EstimatorConfig, skip=frozenset()) -> frozenset:

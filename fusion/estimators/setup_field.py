@@ -65,8 +65,8 @@ def orbit_reference_direction(meas: Measurements, rows: list, over: dict, b_mode
                             f"estimated from this log: |B| departs from IGRF-14's along the orbit by {err_T * 1e9:.0f} "
                             f"nT beyond the white noise{scale}; as much across the field turns its direction by this "
                             f"(not measurable: added to the attitude covariance)"))
-    return [f"{meas.source}: the magnetometer's |B| departs from IGRF-14's along the orbit by {err_T * 1e9:.0f} nT beyond "
-            f"its noise{scale}: the field it measured is not IGRF-14 (another field model or a disturbance); the "
+    return [f"{meas.source}: the magnetometer's |B| departs from IGRF-14's along the orbit by {err_T * 1e9:.0f} nT "
+            f"beyond its noise{scale}: the field it measured is not IGRF-14 (another field model or a disturbance); the "
             f"attitude covariance includes {math.degrees(sig):.2g} deg for the reference direction's error"]
 
 
