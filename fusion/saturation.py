@@ -2,8 +2,12 @@
 (``fusion.estimators.problem``, the graph's rotation factors and the MEKF's propagation).
 
 Detection (from the values alone; a log rarely names its sensor's full scale): a gyro axis whose extreme
-value (per sign) repeats exactly in more than ``MIN_SAMPLES`` (5) samples, more than twice as often as the
-next value below it, at a level above ``MIN_RAD_S``, sits at the sensor's clip level. A clipped sample says
+value (per sign) repeats exactly in more than ``MIN_SAMPLES`` (30) samples, more than twice as often as the
+next value below it, at a level above ``MIN_RAD_S``, sits at the sensor's clip level. 30, not fewer: a
+quantised rate that turns slowly dwells on one code at its turning point (a simulated MPU6050 tumbling at 1-2
+deg/s behind its 5 Hz low-pass puts 6-14 samples on it: 2 of 32 short orbit logs, 15-120 s, seeds 1-8, were
+taken for clipped with 5, none with 30; a stream, whose extremes are still growing, met them all along). A
+clipping swing puts tens of samples on its level within a second. A clipped sample says
 only that the true rate on that axis was at least the level.
 
 What the estimators do with it (the model): the rotation a clipped axis misses over a run of clipped
@@ -25,7 +29,7 @@ from typing import Optional
 
 import numpy as np
 
-MIN_SAMPLES = 5
+MIN_SAMPLES = 30
 MIN_RAD_S = 0.01           # 0.57 deg/s: above Earth rate and resting noise, below any full scale
 
 
@@ -90,3 +94,54 @@ def run_variances(mask: np.ndarray, dt_s: np.ndarray, level_rad_s: np.ndarray) -
     rows = np.array(sorted(ends), dtype=np.int64)
     var = np.array([ends[r] for r in rows]).reshape(len(rows), mask.shape[1]) if len(rows) else np.zeros((0, 3))
     return rows, var
+
+
+class ClipTracker:
+    """``clip_levels`` for a stream (``fusion live``, ``fusion run --stream``): the same rule on the rows seen so
+    far, kept per axis and side as the two largest values and their counts (merged block by block), so the levels
+    appear once a clip has repeated more than ``MIN_SAMPLES`` times, whenever in the stream it happens."""
+
+    def __init__(self):
+        # per axis and side (0: +, 1: -): the largest value, its count, the next value below it, its count
+        self._top = np.full((3, 2), -np.inf)
+        self._n_top = np.zeros((3, 2), np.int64)
+        self._next = np.full((3, 2), -np.inf)
+        self._n_next = np.zeros((3, 2), np.int64)
+        self._rows = 0
+        self._levels: Optional[np.ndarray] = None
+
+    def update(self, omega_body_rad_s: np.ndarray) -> None:
+        """Take in a block of finite rows (n, 3)."""
+        w = np.asarray(omega_body_rad_s, dtype=float)
+        if w.size == 0:
+            return
+        self._rows += len(w)
+        changed = False
+        for side, v_all in ((0, w), (1, -w)):
+            hi = v_all.max(axis=0)
+            for axis in np.nonzero(hi >= self._next[:, side])[0]:       # a block below both values changes nothing
+                v = v_all[:, axis]
+                cand: dict[float, int] = {}
+                for val, cnt in ((self._top[axis, side], self._n_top[axis, side]),
+                                 (self._next[axis, side], self._n_next[axis, side])):
+                    if cnt:
+                        cand[float(val)] = cand.get(float(val), 0) + int(cnt)
+                top_b = float(hi[axis])
+                cand[top_b] = cand.get(top_b, 0) + int(np.count_nonzero(v == top_b))
+                rest = v[v < top_b]
+                if len(rest):
+                    nxt_b = float(rest.max())
+                    cand[nxt_b] = cand.get(nxt_b, 0) + int(np.count_nonzero(rest == nxt_b))
+                best = sorted(cand, reverse=True)[:2]
+                self._top[axis, side], self._n_top[axis, side] = best[0], cand[best[0]]
+                if len(best) > 1:
+                    self._next[axis, side], self._n_next[axis, side] = best[1], cand[best[1]]
+                changed = True
+        if changed:
+            clip = ((self._top > MIN_RAD_S) & (self._n_top > MIN_SAMPLES) & (self._n_top < self._rows)
+                    & (self._n_top > 2 * self._n_next))
+            self._levels = np.where(clip, self._top, np.nan) if clip.any() else None
+
+    def levels(self) -> Optional[np.ndarray]:
+        """(3, 2) as ``clip_levels`` gives for the rows seen so far, or None."""
+        return self._levels

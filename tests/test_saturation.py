@@ -120,3 +120,54 @@ def test_fusion_info_reports_the_clipped_samples(tmp_path):
     u = info["units"]
     assert u["gyro_saturated_count"] > 100 and np.degrees(u["gyro_saturation_level_rad_s"]) == pytest.approx(250.1, abs=0.1)
     assert any("at a clip level" in w for w in info["warnings"])
+
+
+def test_a_stream_finds_the_clip_levels_as_the_whole_log_does(clipped_walk):
+    # fusion live / --stream: the same rule on the rows so far, merged block by block; at the end of the stream
+    # the levels are the whole log's, and before the first clip there are none
+    meas, _ = clipped_walk
+    w = meas.omega_body_rad_s
+    tracker = saturation.ClipTracker()
+    first = None
+    for a in range(0, len(w), 7):
+        tracker.update(w[a:a + 7])
+        if first is None and tracker.levels() is not None:
+            first = a + 7
+    np.testing.assert_array_equal(np.nan_to_num(tracker.levels(), nan=-1.0),
+                                  np.nan_to_num(saturation.clip_levels(w), nan=-1.0))
+    # found within 2 s of the first clipped sample (the swing's first seconds put > 30 samples on the level)
+    first_clipped = int(np.argmax(saturation.clip_mask(w, tracker.levels()).any(axis=1)))
+    assert 0 < first - first_clipped < 2.0 * 200.0, (first_clipped, first)
+
+
+def test_a_stream_is_not_fooled_by_a_quantised_rate_at_its_turning_point():
+    # a slow tumble of a 16-bit MPU6050 behind its 5 Hz low-pass dwells on one code at each turning point
+    # (6-14 samples): with MIN_SAMPLES (30) the stream never sees a level there, nor the whole log or its start
+    w = simulate("orbit", duration_s=1200.0, seed=3).omega_body_rad_s
+    tracker = saturation.ClipTracker()
+    for a in range(0, len(w), 10):
+        tracker.update(w[a:a + 10])
+        assert tracker.levels() is None, a
+    assert saturation.clip_levels(w) is None
+    for seed, dur in ((3, 15.0), (8, 30.0)):           # taken for clipped with 5 samples
+        assert saturation.clip_levels(simulate("orbit", duration_s=dur, seed=seed).omega_body_rad_s) is None
+
+
+def _live_rms_deg(log, rec, capsys) -> float:
+    from fusion.cli import main
+    assert main(["live", str(log), "--frame", "enu", "--speed", "max", "--record", str(rec)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if "error vs truth" in x and "RMS" in x)
+    return float(line.split("RMS")[1].split("deg")[0])
+
+
+def test_a_live_replay_of_a_clipping_gyro_keeps_the_attitude(tmp_path, capsys, monkeypatch):
+    # measured: RMS 8.6 deg over the 121 updates (the batch fixed-lag's smoothed 8.7); before, the stream
+    # took no clip levels after its alignment's first seconds and lost the attitude (77 deg RMS, 159 at the end)
+    from fusion.cli import main
+    log = tmp_path / "clip.mcap"
+    assert main(["simulate", "--scenario", "handheld", "--duration", "120", "--seed", "1", "--gyro", "mpu6050",
+                 "-o", str(log)]) == 0
+    assert _live_rms_deg(log, tmp_path / "a.mcap", capsys) < 15.0
+    # the control: a stream that never sees the levels loses it
+    monkeypatch.setattr(saturation.ClipTracker, "levels", lambda self: None)
+    assert _live_rms_deg(log, tmp_path / "b.mcap", capsys) > 30.0

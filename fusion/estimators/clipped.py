@@ -65,7 +65,7 @@ def clip_var_after(prob, i0: int, i1: int, t_ns: np.ndarray) -> np.ndarray | Non
     if runs is None:
         return None
     rows, var = runs
-    t_after = prob.gyro_t_ns[i0 + rows + 1]
+    t_after = np.asarray(prob.gyro_t_ns[i0:i1 + 1])[rows + 1]          # a slice: a stream's rows index no other way
     tail = np.concatenate([np.cumsum(var.sum(axis=1)[::-1])[::-1], [0.0]])
     return tail[np.searchsorted(t_after, np.asarray(t_ns), side="right")]
 
@@ -76,8 +76,10 @@ def interval_clip_cov(prob, k: int, t: np.ndarray, w: np.ndarray, bias_hat: np.n
     i0, i1 = int(prob.kf_gyro_idx[k]), int(prob.kf_gyro_idx[k + 1])
     t_end = int(prob.gyro_t_ns[i1])
 
+    stamps = np.asarray(prob.gyro_t_ns[i0:i1 + 1])             # a slice: a stream's rows index no other way
+
     def to_end(rows):
-        q = np.append(prob.gyro_t_ns[i0 + rows + 1], t_end)
+        q = np.append(stamps[rows + 1], t_end)
         dR = rotations.partial_rotations(w, t, t_end, q, bias_hat)
         return np.einsum("nji,jk->nik", dR[:-1], dR[-1])            # DeltaR(after row -> end)
     return clip_cov(prob, i0, i1, to_end)

@@ -5,6 +5,7 @@ from typing import Optional
 
 import numpy as np
 
+from fusion import saturation
 from fusion.errors import EstimationError
 
 
@@ -95,6 +96,7 @@ class StreamProblem:
         self.delay_ns = int(round(config.gyro_delay_s * 1e9))
         self.gyro_t_ns = _Tail((), np.int64)       # delayed stamps (build_problem's gyro_t)
         self.omega = _Tail((3,))
+        self.clip = saturation.ClipTracker()     # the gyro's clip levels so far (fusion.saturation)
         self.accel: Optional[_Tail] = None
         self.mag_t_ns = _Tail((), np.int64)
         self.b_body_T = _Tail((3,))
@@ -124,6 +126,11 @@ class StreamProblem:
         return (int(self.kf_t_ns[k]) - self.t0_ns) * 1e-9
 
     # -- input -----------------------------------------------------------------------------------
+    @property
+    def gyro_clip_levels(self):
+        """The clip levels of the gyro rows received so far (``fusion.estimators.clipped`` reads them)."""
+        return self.clip.levels()
+
     def add_gyro(self, t_raw_ns: np.ndarray, omega_body_rad_s: np.ndarray, accel_body_m_s2=None) -> None:
         if self.closed or len(t_raw_ns) == 0:
             return
@@ -148,6 +155,7 @@ class StreamProblem:
             self.accel = _Tail((3,))
         self.gyro_t_ns.append(t - np.int64(self.delay_ns))
         self.omega.append(omega_body_rad_s[keep])
+        self.clip.update(omega_body_rad_s[keep])
         if self.accel is not None:
             self.accel.append(np.full((len(t), 3), np.nan) if accel_body_m_s2 is None
                               else np.asarray(accel_body_m_s2)[keep])
