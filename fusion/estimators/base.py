@@ -117,6 +117,8 @@ class EstimatorConfig:
                                                                   # (setup_field.orbit_reference_direction): in the covariance
     rest_detection: bool = True                                   # ground logs with an accelerometer: zero-rotation
                                                                   # factors on still intervals (factors/rest.py)
+    mag_hard_iron_T: Optional[tuple] = None                       # a body-fixed magnetometer offset (tesla) subtracted from
+                                                                  # every sample (setup_field.orbit_hard_iron)
     ref_field_T: Optional[tuple] = None                           # ned/enu: a constant local reference field (x, y, z in the
                                                                   # frame, tesla) instead of IGRF's (fusion.estimators.setup)
     gyro_calibration: bool = False                                # gyro scale / cross-axis state C(0) (factors/gyro_calibration.py)
@@ -164,6 +166,13 @@ class EstimatorConfig:
             if self.frame == "eci":
                 raise ConfigError("ref_field_T: a constant local field applies to the ground frames 'ned' / 'enu', "
                                   "got frame 'eci' (in orbit the field is IGRF's along the orbit)")
+        if self.mag_hard_iron_T is not None:
+            v = np.asarray(self.mag_hard_iron_T, dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ConfigError(f"mag_hard_iron_T: expected a finite 3-vector in tesla, got {self.mag_hard_iron_T!r}")
+            if self.hard_iron:
+                raise ConfigError("mag_hard_iron_T: a fixed offset and the graph's offset state (hard_iron) are two "
+                                  "models of one thing; expected one of them, got both")
         for name in ("heading_reference_sigma_rad", "dip_reference_sigma_rad", "reference_direction_sigma_rad"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):

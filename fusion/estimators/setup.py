@@ -30,7 +30,7 @@ from fusion.estimators import noise_id
 from fusion.estimators.base import EstimatorConfig
 from fusion.estimators.model_number import ModelNumber
 from fusion.estimators.setup_field import (field_departs_from_igrf, gravity_window_sigma_rad, local_field_rows,
-                                           model_field, orbit_reference_direction, profile_mag_sigma,
+                                           model_field, orbit_hard_iron, orbit_reference_direction, profile_mag_sigma,
                                            widen_heading_reference)
 from fusion.types import Measurements
 
@@ -288,7 +288,10 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
             white = nm.mag_noise_sigma_T
         b_model = (np.tile(np.asarray(ref_field), (int(finite.sum()), 1)) if ref_field is not None
                    else model_field(meas, frame, finite))
-        err_mag = noise_id.field_model_error_T(meas.b_body_T[finite], b_model, white)
+        if frame == "eci" and not options.hard_iron:      # --hard-iron: the graph's own offset state instead
+            warns += orbit_hard_iron(meas, rows, over, b_model, white)
+        b_meas = meas.b_body_T[finite] - np.asarray(over.get("mag_hard_iron_T", (0.0, 0.0, 0.0)))
+        err_mag = noise_id.field_model_error_T(b_meas, b_model, white)
         # the magnitude sees only the radial part of a disturbance; the dip's spread against gravity sees
         # the direction (the larger of the two, the white noise taken out)
         err = max(err_mag, math.sqrt(max(dip_spread_T**2 - white**2, 0.0)))

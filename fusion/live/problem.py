@@ -175,6 +175,8 @@ class StreamProblem:
         if not keep.any():
             return
         t, b, r = t_ns[keep], np.asarray(b_body_T)[keep], np.asarray(b_ref_T)[keep]
+        if self.config.mag_hard_iron_T is not None:    # as build_problem: the offset found in the log
+            b = b - np.asarray(self.config.mag_hard_iron_T, dtype=float)
         self._last_mag = int(t[-1])
         self.counts["mag_samples"] += len(t)
         finite = np.all(np.isfinite(b), axis=1)
