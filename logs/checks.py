@@ -16,8 +16,8 @@ Values (gyro, magnetometer, accelerometer): a component that is +-inf or beyond
 ``VALUE_LIMIT`` (1e12, not a measurement in any unit) makes its row NaN, "not measured", as the
 log contract says (counted in ``notes['<role>_invalid']``, and so in ``<role>_nan``); an
 all-zero magnetometer row (a driver's placeholder: the geomagnetic field is never zero) is NaN too
-(``notes['mag_zero']``). Saturation (``fusion.saturation``'s rule: an extreme value per axis and sign that repeats exactly, far more
-often than the next value below it):
+(``notes['mag_zero']``). Saturation (``fusion.saturation``'s rule: an extreme value per axis and sign
+that repeats exactly, far more often than the next value below it):
 ``notes['gyro_saturated']`` = rows at a clip level, ``notes['gyro_saturation_level_rad_s']`` = the
 largest such level (None without), and a warning. A ``/truth/attitude`` quaternion that is not of
 unit norm (within ``TRUTH_QUAT_NORM_TOL``) is a ``LogError``.

@@ -34,7 +34,7 @@ def record_clip_levels(prob, source: str) -> None:
 def clip_runs(prob, i0: int, i1: int):
     """The clipped runs among gyro samples [i0, i1) (``fusion.saturation.run_variances``): (rows within the
     stretch, variances (m, 3) rad^2), or None when none is clipped."""
-    levels = getattr(prob, "gyro_clip_levels", None)
+    levels = prob.gyro_clip_levels
     if levels is None:
         return None
     mask = saturation.clip_mask(prob.omega[i0:i1], levels)

@@ -307,7 +307,7 @@ def resolve(meas: Measurements, options: RunOptions = RunOptions()) -> Setup:
         if use_local and options.declination_deg is None and err > 0.0:
             widen_heading_reference(rows, over, ref_field, err)
         if frame == "eci" and err > 0.0:
-            warns += orbit_reference_direction(meas, rows, over, b_model, err)
+            warns += orbit_reference_direction(meas, rows, over, b_meas, b_model, err)
     # --- gravity direction (ground logs with an accelerometer)
     if ground and meas.accel_body_m_s2 is not None and over.get("gravity", True):
         grow, gsig = _gravity_sigma(meas, base, kf_dt, gyro_name is None)

@@ -81,7 +81,8 @@ def orbit_hard_iron(meas: Measurements, rows: list, over: dict, b_model_T: np.nd
             f"subtracted from every sample"]
 
 
-def orbit_reference_direction(meas: Measurements, rows: list, over: dict, b_model_T: np.ndarray, err_T: float) -> list:
+def orbit_reference_direction(meas: Measurements, rows: list, over: dict, b_meas_T: np.ndarray, b_model_T: np.ndarray,
+                              err_T: float) -> list:
     """In orbit, a field that departs from IGRF-14 along the orbit beyond the white noise (``err_T``: the spread of
     |B| - |B_ref| about the log's median ratio, noise_id.field_model_error_T; another field model, a residual
     disturbance) also turns the reference DIRECTION, which no sensor here measures. An error dB, isotropic, has 1/3
@@ -92,12 +93,12 @@ def orbit_reference_direction(meas: Measurements, rows: list, over: dict, b_mode
     no averaging takes it out: it goes into the attitude covariance (``reference_direction_sigma_rad``,
     base.reference_field_cov_rad2) beside the keyframes' independent sigmas. Returns the warnings. Measured on a
     Basilisk log with its centred-dipole field (20 min, seed 3; 10.1 deg from IGRF-14's direction on average, |B|
-    15.6 % below it): isam2 12.2 deg RMS, where the covariance had claimed 0.3-0.5 deg (NEES 4,194)."""
-    finite = np.all(np.isfinite(meas.b_body_T), axis=1)
+    15.6 % below it): isam2 12.2 deg RMS, where the covariance had claimed 0.3-0.5 deg (NEES 4,194). ``b_meas_T``:
+    the finite samples as the estimator reads them (a hard-iron offset found in the log taken out)."""
     b = float(np.median(np.linalg.norm(b_model_T, axis=1))) if len(b_model_T) else 0.0
-    if not b > 0 or not finite.any():
+    if not b > 0 or not len(b_meas_T):
         return []
-    ratio = float(np.median(np.linalg.norm(meas.b_body_T[finite], axis=1))) / b
+    ratio = float(np.median(np.linalg.norm(b_meas_T, axis=1))) / b
     excess_T = max(abs(ratio - 1.0) - FIELD_DEPARTURE_FRACTION, 0.0) * b
     d_T = math.hypot(err_T, excess_T)
     sig = math.sqrt(2.0) * d_T / b
